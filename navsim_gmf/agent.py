@@ -1,0 +1,164 @@
+"""``GMFDriveAgent``: the NAVSIM ``AbstractAgent`` adapter around :class:`GMFDriveModel`.
+
+Works with NAVSIM v1.1 (``AbstractAgent(requires_scene)``) and v2.x
+(``AbstractAgent(trajectory_sampling, requires_scene)``); all version differences live in
+``navsim_gmf.navsim_api``. Hydra builds it from ``configs/agent/gmf_drive.yaml``.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any, Dict, List, Mapping, Optional, Union
+
+import numpy as np
+import torch
+
+from navsim_gmf import navsim_api
+from navsim_gmf.callbacks import LossComponentsLogger
+from navsim_gmf.checkpoint import load_checkpoint
+from navsim_gmf.config import GMFDriveConfig, resolve_config
+from navsim_gmf.features.builders import GMFFeatureBuilder, GMFTargetBuilder
+from navsim_gmf.losses import compute_losses
+from navsim_gmf.model.gmf_drive import GMFDriveModel
+from navsim_gmf.model.planner.anchors import kinematic_anchor_set, load_anchors
+from navsim_gmf.optim import build_optimizers
+
+logger = logging.getLogger(__name__)
+
+AGENT_NAME = "gmf_drive"
+TRAJECTORY_KEY = "trajectory"
+XY_DIMS = 2
+# Where the planner's anchors came from; "placeholder" ones must be replaced by a checkpoint.
+ANCHORS_FROM_FILE, ANCHORS_BUILTIN, ANCHORS_PLACEHOLDER, ANCHORS_CHECKPOINT = "file", "builtin", "placeholder", "checkpoint"
+
+ANCHORS_HELP = (
+    "GMF-Drive needs trajectory anchors to train: make them with\n"
+    "  navsim-gmf anchors --cache $NAVSIM_EXP_ROOT/training_cache --out anchors.npy\n"
+    "(k-means over the cached future trajectories of your training split) and pass\n"
+    "  agent.config.anchors_path=/abs/path/anchors.npy\n"
+    "For a quick test only, agent.config.use_builtin_anchors=true uses a small kinematic set."
+)
+
+
+class AnchorsMissingError(RuntimeError):
+    """Training (or planning without a checkpoint) was asked for without trajectory anchors."""
+
+
+class GMFDriveAgent(navsim_api.AbstractAgent):
+    """GMF-Drive as a NAVSIM agent.
+
+    :param config: a :class:`GMFDriveConfig`, or Hydra/plain-dict overrides of its defaults.
+    :param checkpoint_path: Lightning ``.ckpt``, state dict ``.pt`` or ``.safetensors`` loaded by
+        :meth:`initialize` (NAVSIM calls it before scoring).
+    :param trajectory_sampling: NAVSIM v2's argument (a ``TrajectorySampling`` or a dict of its
+        fields); default 4 s at 0.5 s. Accepted on v1.1 too.
+    """
+
+    def __init__(
+        self,
+        config: Union[None, GMFDriveConfig, Mapping[str, Any]] = None,
+        checkpoint_path: Optional[str] = None,
+        trajectory_sampling: Any = None,
+    ) -> None:
+        sampling = _resolve_sampling(trajectory_sampling)
+        super().__init__(**navsim_api.abstract_agent_init_kwargs(sampling))
+        # v1.1's base does not store the sampling; keep it ourselves under v2's attribute name.
+        self._trajectory_sampling = sampling
+        self.config = resolve_config(config)
+        if sampling is not None and sampling.num_poses != self.config.planner.num_poses:
+            raise ValueError(
+                f"trajectory_sampling has {sampling.num_poses} poses but planner.num_poses is "
+                f"{self.config.planner.num_poses}"
+            )
+        self._checkpoint_path = checkpoint_path
+        anchors, self.anchors_source = self._initial_anchors()
+        self.model = GMFDriveModel(self.config, torch.as_tensor(anchors))
+        self.last_loss_components: Dict[str, torch.Tensor] = {}
+
+    # -- anchors -----------------------------------------------------------------------------------
+    def _initial_anchors(self):
+        planner = self.config.planner
+        if self.config.anchors_path is not None:
+            anchors = load_anchors(self.config.anchors_path, num_poses=planner.num_poses)
+            if anchors.shape[0] != planner.num_modes:
+                raise ValueError(
+                    f"{self.config.anchors_path} holds {anchors.shape[0]} anchors but "
+                    f"planner.num_modes is {planner.num_modes}"
+                )
+            return anchors, ANCHORS_FROM_FILE
+        if self.config.use_builtin_anchors:
+            return kinematic_anchor_set(planner.num_modes, planner.num_poses), ANCHORS_BUILTIN
+        # Scoring loads anchors from the checkpoint; until then the buffer holds zeros.
+        return np.zeros((planner.num_modes, planner.num_poses, XY_DIMS), np.float32), ANCHORS_PLACEHOLDER
+
+    def _require_anchors(self, what: str) -> None:
+        if self.anchors_source == ANCHORS_PLACEHOLDER:
+            raise AnchorsMissingError(f"cannot {what}: no anchors and no checkpoint loaded.\n{ANCHORS_HELP}")
+
+    # -- AbstractAgent -----------------------------------------------------------------------------
+    def name(self) -> str:  # noqa: D102
+        return AGENT_NAME
+
+    def initialize(self) -> None:
+        """Load ``checkpoint_path`` strictly (NAVSIM calls this once per worker before scoring)."""
+        if self._checkpoint_path is None:
+            logger.warning("GMFDriveAgent.initialize: no checkpoint_path, the model keeps its current weights")
+            return
+        load_checkpoint(self, self._checkpoint_path, allow_unsafe_pickle=self.config.allow_unsafe_pickle)
+        self.anchors_source = ANCHORS_CHECKPOINT
+
+    def get_sensor_config(self) -> Any:  # noqa: D102
+        return self.config.features.sensor_config()
+
+    def get_feature_builders(self) -> List[Any]:  # noqa: D102
+        return [GMFFeatureBuilder(self.config.features)]
+
+    def get_target_builders(self) -> List[Any]:  # noqa: D102
+        return [GMFTargetBuilder(self.config.targets)]
+
+    def forward(self, features: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+        """The whole training or inference pass; needs no targets (NAVSIM never passes them)."""
+        if self.training:
+            self._require_anchors("train")
+        return self.model(features)
+
+    def compute_loss(
+        self,
+        features: Dict[str, torch.Tensor],
+        targets: Dict[str, torch.Tensor],
+        predictions: Dict[str, torch.Tensor],
+    ) -> torch.Tensor:
+        """Scalar total loss; the components are kept for :class:`LossComponentsLogger`."""
+        total, components = compute_losses(targets, predictions, self.config.loss)
+        self.last_loss_components = {name: value.detach() for name, value in components.items()}
+        return total
+
+    def get_optimizers(self) -> Dict[str, Any]:  # noqa: D102
+        self._require_anchors("train")
+        return build_optimizers(self.parameters(), self.config.optimizer)
+
+    def get_training_callbacks(self) -> List[Any]:  # noqa: D102
+        return [LossComponentsLogger()]
+
+    def compute_trajectory(self, agent_input: Any) -> Any:
+        """Plan for one ``AgentInput`` on the agent's device (CPU when NAVSIM scores); CPU numpy out."""
+        self._require_anchors("plan")
+        self.eval()
+        device = next(self.parameters()).device
+        features: Dict[str, torch.Tensor] = {}
+        for builder in self.get_feature_builders():
+            features.update(builder.compute_features(agent_input))
+        batch = {key: value.unsqueeze(0).to(device) for key, value in features.items()}
+        with torch.no_grad():
+            poses = self.forward(batch)[TRAJECTORY_KEY][0].float().cpu().numpy()
+        return navsim_api.make_trajectory(poses, self._trajectory_sampling)
+
+
+def _resolve_sampling(trajectory_sampling: Any) -> Any:
+    # Hydra hands a plain dict when the yaml gives the fields without a _target_ (our yaml does, so
+    # it composes without nuplan installed).
+    if trajectory_sampling is None:
+        return None
+    if isinstance(trajectory_sampling, Mapping):
+        return navsim_api.TrajectorySampling(**dict(trajectory_sampling))
+    return trajectory_sampling

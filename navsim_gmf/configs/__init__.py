@@ -1,0 +1,1 @@
+"""Hydra config package (pkg://navsim_gmf.configs): the ``agent`` group."""

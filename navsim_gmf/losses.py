@@ -1,0 +1,225 @@
+"""Training losses: winner-takes-all trajectory loss, Hungarian agent loss, BEV semantic CE.
+
+``compute_losses(targets, predictions, config) -> (total, components)``.
+
+Targets (NAVSIM/TransFuser target builder): ``trajectory`` (B, P, 3), ``agent_states`` (B, A, 5),
+``agent_labels`` (B, A) bool, ``bev_semantic_map`` (B, H, W) class ids.
+Predictions: the planner's ``mode_trajectories`` (B, L, K, P, 3), ``mode_logits`` (B, L, K),
+``mode_anchors`` (B, K, P, 2); the agent head's ``agent_states`` (B, A, 5), ``agent_labels`` (B, A)
+logits; the BEV head's ``bev_semantic_map`` (B, C, H, W) logits. A component whose weight is 0 is
+skipped and its inputs are not required (ablations without an auxiliary head).
+
+All loss arithmetic runs in float32 with autocast disabled.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Dict, Mapping, Tuple
+
+import torch
+import torch.nn.functional as F
+from scipy.optimize import linear_sum_assignment
+
+XY_DIMS = 2
+AGENT_XY = slice(0, 2)
+# At least one ground-truth agent in the normaliser, so an empty scene gives a zero box loss.
+MIN_AGENT_NORMALISER = 1.0
+
+
+@dataclass
+class LossConfig:
+    """Loss weights (DiffusionDrive's defaults) and focal-loss parameters."""
+
+    # Sigmoid focal loss on the per-mode classification (positive = anchor nearest to the GT).
+    trajectory_cls_weight: float = 10.0
+    # L1 on (x, y, heading) of the positive mode.
+    trajectory_reg_weight: float = 8.0
+    # Multiplies the sum over cascade layers of (cls + reg).
+    trajectory_weight: float = 12.0
+    # Hungarian-matched agent existence BCE and box L1 (also the matching-cost weights, as TransFuser).
+    agent_class_weight: float = 10.0
+    agent_box_weight: float = 1.0
+    # BEV semantic cross-entropy.
+    bev_semantic_weight: float = 14.0
+    # Focal loss parameters (RetinaNet's / DiffusionDrive's).
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+
+    def __post_init__(self) -> None:
+        for name in ("trajectory_cls_weight", "trajectory_reg_weight", "trajectory_weight", "agent_class_weight",
+                     "agent_box_weight", "bev_semantic_weight", "focal_gamma"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.focal_alpha <= 1.0:
+            raise ValueError(f"focal_alpha must be in [0, 1], got {self.focal_alpha}")
+
+
+def _require(mapping: Mapping[str, torch.Tensor], key: str, where: str) -> torch.Tensor:
+    if key not in mapping:
+        raise KeyError(f"{where} lack '{key}' (present: {sorted(mapping)})")
+    return mapping[key].float()
+
+
+def sigmoid_focal_loss(logits: torch.Tensor, targets: torch.Tensor, alpha: float, gamma: float) -> torch.Tensor:
+    """Element-wise sigmoid focal loss (RetinaNet), float32, no reduction."""
+    logits, targets = logits.float(), targets.float()
+    prob = torch.sigmoid(logits)
+    ce = F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
+    p_t = prob * targets + (1 - prob) * (1 - targets)
+    alpha_t = alpha * targets + (1 - alpha) * (1 - targets)
+    return alpha_t * ce * (1 - p_t) ** gamma
+
+
+def nearest_anchor(anchors: torch.Tensor, gt_xy: torch.Tensor) -> torch.Tensor:
+    """Index of the anchor with the smallest mean waypoint L2 distance to the ground truth.
+
+    :param anchors: (B, K, P, 2) or (K, P, 2) metres.
+    :param gt_xy: (B, P, 2) metres.
+    :return: (B,) int64.
+    """
+    if anchors.dim() == 3:
+        anchors = anchors[None].expand(gt_xy.shape[0], -1, -1, -1)
+    distance = torch.linalg.norm(anchors.float() - gt_xy.float()[:, None], dim=-1).mean(-1)
+    return distance.argmin(dim=-1)
+
+
+def trajectory_loss(
+    mode_trajectories: torch.Tensor,
+    mode_logits: torch.Tensor,
+    anchors: torch.Tensor,
+    gt_trajectory: torch.Tensor,
+    config: LossConfig,
+) -> Dict[str, torch.Tensor]:
+    """Winner-takes-all loss per cascade layer.
+
+    Focal loss is summed over modes and averaged over the batch (one positive per sample, so this is
+    the usual normalisation by the number of positives); L1 is averaged over waypoints, the 3 pose
+    dims and the batch. Returns per-layer terms and their weighted sum ``"trajectory"`` (before
+    ``trajectory_weight``).
+    """
+    batch, num_layers, num_modes = mode_logits.shape
+    positive = nearest_anchor(anchors, gt_trajectory[..., :XY_DIMS])
+    onehot = F.one_hot(positive, num_modes).float()
+    batch_index = torch.arange(batch, device=positive.device)
+    out: Dict[str, torch.Tensor] = {}
+    total = mode_logits.new_zeros((), dtype=torch.float32)
+    for layer in range(num_layers):
+        focal = sigmoid_focal_loss(mode_logits[:, layer], onehot, config.focal_alpha, config.focal_gamma)
+        cls = focal.sum(-1).mean()
+        chosen = mode_trajectories[batch_index, layer, positive]
+        reg = F.l1_loss(chosen.float(), gt_trajectory.float())
+        out[f"trajectory_cls_layer{layer}"] = cls
+        out[f"trajectory_reg_layer{layer}"] = reg
+        total = total + config.trajectory_cls_weight * cls + config.trajectory_reg_weight * reg
+    out["trajectory"] = total
+    return out
+
+
+@torch.no_grad()
+def agent_matching_cost(
+    pred_states: torch.Tensor, pred_logits: torch.Tensor, gt_states: torch.Tensor, gt_valid: torch.Tensor,
+    config: LossConfig,
+) -> torch.Tensor:
+    """(B, A_pred, A_gt) cost: class_weight * BCE(pred logit, gt valid) + box_weight * valid * L1(xy)."""
+    logits = pred_logits.float()[:, :, None]  # (B, N, 1)
+    valid = gt_valid.float()[:, None, :]  # (B, 1, M)
+    bce = F.binary_cross_entropy_with_logits(
+        logits.expand(-1, -1, valid.shape[-1]), valid.expand(-1, logits.shape[1], -1), reduction="none"
+    )
+    l1 = (pred_states.float()[:, :, None, AGENT_XY] - gt_states.float()[:, None, :, AGENT_XY]).abs().sum(-1)
+    return config.agent_class_weight * bce + config.agent_box_weight * valid * l1
+
+
+def agent_matching_cost_ref(
+    pred_states: torch.Tensor, pred_logits: torch.Tensor, gt_states: torch.Tensor, gt_valid: torch.Tensor,
+    config: LossConfig,
+) -> torch.Tensor:
+    """Plain loop reference of :func:`agent_matching_cost`."""
+    batch, num_pred = pred_logits.shape
+    num_gt = gt_valid.shape[1]
+    cost = torch.zeros((batch, num_pred, num_gt), dtype=torch.float64)
+    for b in range(batch):
+        for i in range(num_pred):
+            p = torch.sigmoid(pred_logits[b, i].double())
+            for j in range(num_gt):
+                y = float(gt_valid[b, j])
+                bce = -(y * torch.log(p) + (1 - y) * torch.log(1 - p))
+                l1 = (pred_states[b, i, :2].double() - gt_states[b, j, :2].double()).abs().sum()
+                cost[b, i, j] = config.agent_class_weight * bce + config.agent_box_weight * y * l1
+    return cost
+
+
+def agent_loss(
+    pred_states: torch.Tensor, pred_logits: torch.Tensor, gt_states: torch.Tensor, gt_valid: torch.Tensor,
+    config: LossConfig,
+) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Hungarian-matched agent loss, as TransFuser: (BCE over all matched pairs, box L1 / #valid GT)."""
+    cost = agent_matching_cost(pred_states, pred_logits, gt_states, gt_valid, config).cpu().numpy()
+    pred_index, gt_index = [], []
+    for sample_cost in cost:
+        rows, cols = linear_sum_assignment(sample_cost)
+        pred_index.append(torch.as_tensor(rows, dtype=torch.long))
+        gt_index.append(torch.as_tensor(cols, dtype=torch.long))
+    device = pred_states.device
+    batch_index = torch.cat([torch.full_like(r, b) for b, r in enumerate(pred_index)]).to(device)
+    pred_flat, gt_flat = torch.cat(pred_index).to(device), torch.cat(gt_index).to(device)
+    matched_pred = pred_states.float()[batch_index, pred_flat]
+    matched_gt = gt_states.float()[batch_index, gt_flat]
+    matched_valid = gt_valid.float()[batch_index, gt_flat]
+    normaliser = torch.clamp(gt_valid.float().sum(), min=MIN_AGENT_NORMALISER)
+    box = ((matched_pred - matched_gt).abs().sum(-1) * matched_valid).sum() / normaliser
+    cls = F.binary_cross_entropy_with_logits(pred_logits.float()[batch_index, pred_flat], matched_valid)
+    return cls, box
+
+
+def compute_losses(
+    targets: Mapping[str, torch.Tensor], predictions: Mapping[str, torch.Tensor], config: LossConfig
+) -> Tuple[torch.Tensor, Dict[str, torch.Tensor]]:
+    """Total weighted loss (scalar float32) and its unweighted components.
+
+    Components: ``trajectory_cls_layer{l}``, ``trajectory_reg_layer{l}``, ``trajectory`` (cls/reg
+    weighted sum over layers), ``agent_class``, ``agent_box``, ``bev_semantic``.
+    total = trajectory_weight * trajectory + agent_class_weight * agent_class
+            + agent_box_weight * agent_box + bev_semantic_weight * bev_semantic.
+    """
+    tensors = [value for value in predictions.values() if torch.is_tensor(value)]
+    if not tensors:
+        raise ValueError("predictions hold no tensors")
+    device_type = tensors[0].device.type
+    with torch.autocast(device_type=device_type, enabled=False):
+        components: Dict[str, torch.Tensor] = {}
+        terms = []
+        if config.trajectory_weight > 0:
+            traj = trajectory_loss(
+                _require(predictions, "mode_trajectories", "predictions"),
+                _require(predictions, "mode_logits", "predictions"),
+                _require(predictions, "mode_anchors", "predictions"),
+                _require(targets, "trajectory", "targets"),
+                config,
+            )
+            components.update(traj)
+            terms.append(config.trajectory_weight * traj["trajectory"])
+        if config.agent_class_weight > 0 or config.agent_box_weight > 0:
+            cls, box = agent_loss(
+                _require(predictions, "agent_states", "predictions"),
+                _require(predictions, "agent_labels", "predictions"),
+                _require(targets, "agent_states", "targets"),
+                _require(targets, "agent_labels", "targets"),
+                config,
+            )
+            components["agent_class"], components["agent_box"] = cls, box
+            terms.append(config.agent_class_weight * cls + config.agent_box_weight * box)
+        if config.bev_semantic_weight > 0:
+            if "bev_semantic_map" not in targets:
+                raise KeyError(f"targets lack 'bev_semantic_map' (present: {sorted(targets)})")
+            logits = _require(predictions, "bev_semantic_map", "predictions")
+            labels = targets["bev_semantic_map"].long()
+            if logits.shape[-2:] != labels.shape[-2:]:
+                raise ValueError(f"bev_semantic_map logits {tuple(logits.shape)} and target {tuple(labels.shape)} differ in size")
+            components["bev_semantic"] = F.cross_entropy(logits, labels)
+            terms.append(config.bev_semantic_weight * components["bev_semantic"])
+        if not terms:
+            raise ValueError("every loss weight is 0: nothing to optimise")
+        total = torch.stack(terms).sum()
+    return total, components

@@ -1,0 +1,255 @@
+"""AwareSSM: distance-decayed, direction-aware, channel-wise selective scan (GMF-Drive, AwareSSM).
+
+For a serialised BEV sequence ``x (B, L, C)`` with normalised ego distances ``d (L,)``:
+
+    x'_t = x_t * exp(-lambda * d_t)                 distance decay, lambda = softplus(rho) > 0
+    [Delta_t, B_t, C_t] = W_in x'_t + b_in          three projections C -> d_state (fused)
+    u_t  = B_t * C_t                                exogenous drive
+    A    = w_fw A_forward + w_lat A_lateral + w_bw A_backward      w: one row per scan pattern
+    a_t  = sigmoid(A + Delta_t)                     channel-wise transition gate
+    h_t  = a_t * h_{t-1} + u_t,  h_0 = u_0          one diagonal_scan call for all patterns
+    y_t  = W_out LayerNorm(h_t) + b_out             back to C channels
+
+``d_state = expansion * C``: the state is channel-wise (diagonal), one scalar per state channel, as
+in the paper's first-order recurrence. Raster and zigzag share every parameter except their row of
+direction weights ``w``: the paper's combination weights "are determined by the sequence type", which
+only means something if the A_* vectors they mix are shared. Decay, gates, the scan and the norm run
+in float32 (float64 when the input is float64, for the reference tests).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional, Sequence, Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from navsim_gmf.ops.scan import diagonal_scan, diagonal_scan_ref
+
+PATTERN_RASTER = 0
+PATTERN_ZIGZAG = 1
+NUM_PATTERNS = 2
+# (forward, lateral, backward) components of A.
+NUM_DIRECTIONS = 3
+NUM_INPUT_PROJECTIONS = 3  # Delta, B, C
+LAYER_NORM_EPS = 1e-5
+
+
+@dataclass
+class AwareSSMConfig:
+    """AwareSSM hyper-parameters; docs/bev_ssm.md motivates each default."""
+
+    # d_state = expansion * channels. 1 keeps the block's cost at the channel width (the paper gives
+    # no d_state); raise it to give the scan more state per input channel.
+    expansion: int = 1
+    # Direction-aware A (three vectors mixed by per-pattern weights). False: one learnable A shared
+    # by all patterns (EfficientVMamba's plain selective scan, and the "no direction" ablation).
+    direction_aware: bool = True
+    # Multiply inputs by exp(-lambda d / d_max) before the projections. False: no decay, no lambda.
+    distance_decay: bool = True
+    # lambda at initialisation: 0.5 keeps exp(-0.5) = 0.61 of the farthest cell, a mild prior that
+    # near cells matter more without muting the far field.
+    decay_init: float = 0.5
+    # Memory length 1 / (1 - sigmoid(A)) at init, in steps, spread geometrically over the state
+    # channels from min to max: 2 steps is a local filter, 256 steps spans four 64-cell scan lines.
+    init_memory_min: float = 2.0
+    init_memory_max: float = 256.0
+    # A_forward = A_0 + offset, A_lateral = A_0, A_backward = A_0 - offset (logit units), so that a
+    # forward-heavy weight row gives longer memory (global) and a balanced row shorter (local).
+    direction_logit_offset: float = 1.0
+    # Initial (w_fw, w_lat, w_bw) for raster: forward emphasised (paper: forward > lateral > backward).
+    raster_weights_init: Tuple[float, float, float] = (0.6, 0.3, 0.1)
+    # Initial (w_fw, w_lat, w_bw) for zigzag: same ordering, flatter ("balances local neighbourhood").
+    zigzag_weights_init: Tuple[float, float, float] = (0.4, 0.35, 0.25)
+    # Scale of the default Delta projection init: small so a_t starts near sigmoid(A) and the memory
+    # lengths above hold at the start of training.
+    delta_init_gain: float = 0.1
+    # LayerNorm on h before the output projection: with a_t near 1 the state sums up to
+    # ~memory-length inputs, and the norm removes that scale (u_t = B_t * C_t is not (1 - a_t)-scaled).
+    output_norm: bool = True
+
+    def __post_init__(self) -> None:
+        if int(self.expansion) != self.expansion or self.expansion < 1:
+            raise ValueError(f"AwareSSMConfig.expansion must be an integer >= 1, got {self.expansion}")
+        self.expansion = int(self.expansion)
+        if not self.decay_init > 0:
+            raise ValueError(f"AwareSSMConfig.decay_init must be > 0 (lambda = softplus(rho)), got {self.decay_init}")
+        if not self.init_memory_min > 1:
+            raise ValueError(f"AwareSSMConfig.init_memory_min must be > 1 step, got {self.init_memory_min}")
+        if not self.init_memory_max >= self.init_memory_min:
+            raise ValueError(
+                f"AwareSSMConfig.init_memory_max must be >= init_memory_min, got {self.init_memory_max}"
+            )
+        if not math.isfinite(self.direction_logit_offset):
+            raise ValueError(f"AwareSSMConfig.direction_logit_offset must be finite, got {self.direction_logit_offset}")
+        for name in ("raster_weights_init", "zigzag_weights_init"):
+            weights = tuple(float(w) for w in getattr(self, name))
+            if len(weights) != NUM_DIRECTIONS or not all(math.isfinite(w) for w in weights):
+                raise ValueError(f"AwareSSMConfig.{name} must be 3 finite numbers (fw, lat, bw), got {weights}")
+            setattr(self, name, weights)
+        if not self.delta_init_gain >= 0:
+            raise ValueError(f"AwareSSMConfig.delta_init_gain must be >= 0, got {self.delta_init_gain}")
+
+
+def _inverse_softplus(value: float) -> float:
+    return math.log(math.expm1(value))
+
+
+def _logit(p: torch.Tensor) -> torch.Tensor:
+    return torch.log(p) - torch.log1p(-p)
+
+
+class AwareSSM(nn.Module):
+    """Spatial-aware SSM over serialised BEV features; ``(B, L, C) -> (B, L, C)``. See module doc."""
+
+    def __init__(self, config: AwareSSMConfig, channels: int) -> None:
+        super().__init__()
+        if channels < 1:
+            raise ValueError(f"channels must be >= 1, got {channels}")
+        self.config = config
+        self.channels = channels
+        self.d_state = config.expansion * channels
+        d = self.d_state
+        # One matmul for Delta, B, C (rows [0:d], [d:2d], [2d:3d]).
+        self.in_proj = nn.Linear(channels, NUM_INPUT_PROJECTIONS * d)
+        with torch.no_grad():
+            self.in_proj.weight[:d].mul_(config.delta_init_gain)
+            self.in_proj.bias[:d].zero_()
+        self.out_proj = nn.Linear(d, channels)
+        self.out_norm = nn.LayerNorm(d, eps=LAYER_NORM_EPS) if config.output_norm else None
+
+        memory = torch.logspace(
+            math.log10(config.init_memory_min), math.log10(config.init_memory_max), d, dtype=torch.float64
+        )
+        base = _logit(1.0 - 1.0 / memory).float()
+        if config.direction_aware:
+            offset = config.direction_logit_offset
+            self.transition_forward = nn.Parameter(base + offset)
+            self.transition_lateral = nn.Parameter(base.clone())
+            self.transition_backward = nn.Parameter(base - offset)
+            weights = torch.tensor([config.raster_weights_init, config.zigzag_weights_init], dtype=torch.float32)
+            self.direction_weights = nn.Parameter(weights)  # (NUM_PATTERNS, 3): rows raster, zigzag
+        else:
+            self.transition = nn.Parameter(base)
+        if config.distance_decay:
+            self.decay_rho = nn.Parameter(torch.tensor(_inverse_softplus(config.decay_init)))
+
+    # -- pieces shared by the fast path and the reference -------------------------------------------
+    def decay_rate(self, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """lambda = softplus(rho) > 0, a scalar computed in ``dtype`` (requires ``distance_decay``)."""
+        return F.softplus(self.decay_rho.to(dtype))
+
+    def decay_factor(self, distance: torch.Tensor) -> torch.Tensor:
+        """``exp(-lambda * d)`` elementwise for normalised distances ``d`` (any shape), in d's dtype."""
+        return torch.exp(-self.decay_rate(distance.dtype) * distance)
+
+    def transition_bias(self, pattern_indices: Sequence[int], dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """A per pattern, ``(P, d_state)`` in ``dtype``."""
+        if not self.config.direction_aware:
+            return self.transition.to(dtype)[None].expand(len(pattern_indices), -1)
+        index = torch.as_tensor(list(pattern_indices), dtype=torch.long, device=self.direction_weights.device)
+        weights = self.direction_weights.to(dtype)[index]  # (P, 3)
+        directions = torch.stack(
+            [self.transition_forward, self.transition_lateral, self.transition_backward]
+        ).to(dtype)  # (3, d)
+        return weights @ directions
+
+    def _check(self, x_stack: torch.Tensor, distance: Optional[torch.Tensor], pattern_indices: Sequence[int]) -> None:
+        if x_stack.dim() != 4 or x_stack.shape[-1] != self.channels:
+            raise ValueError(f"expected x of shape (P, B, L, {self.channels}), got {tuple(x_stack.shape)}")
+        if len(pattern_indices) != x_stack.shape[0]:
+            raise ValueError(f"{len(pattern_indices)} pattern indices for {x_stack.shape[0]} stacked sequences")
+        if any(not 0 <= p < NUM_PATTERNS for p in pattern_indices):
+            raise ValueError(f"pattern indices must be in [0, {NUM_PATTERNS}), got {list(pattern_indices)}")
+        if self.config.distance_decay:
+            if distance is None:
+                raise ValueError("distance_decay is on: pass distance (P, L), d_i / d_max aligned with each sequence")
+            if distance.shape != (x_stack.shape[0], x_stack.shape[2]):
+                raise ValueError(
+                    f"distance must be (P, L) = {(x_stack.shape[0], x_stack.shape[2])}, got {tuple(distance.shape)}"
+                )
+
+    # -- fast path ---------------------------------------------------------------------------------
+    def forward_patterns(
+        self,
+        x_stack: torch.Tensor,
+        distance: Optional[torch.Tensor],
+        pattern_indices: Sequence[int],
+    ) -> torch.Tensor:
+        """All patterns in one scan call: ``x_stack (P, B, L, C)``, ``distance (P, L)`` -> ``(P, B, L, C)``.
+
+        ``pattern_indices[p]`` (PATTERN_RASTER / PATTERN_ZIGZAG) picks the direction weights of slot p.
+        """
+        self._check(x_stack, distance, pattern_indices)
+        num_patterns, batch, length, _ = x_stack.shape
+        compute = torch.float64 if x_stack.dtype == torch.float64 else torch.float32
+        if self.config.distance_decay:
+            decay = self.decay_factor(distance.to(device=x_stack.device, dtype=compute))
+            x_stack = (x_stack.to(compute) * decay[:, None, :, None]).to(x_stack.dtype)
+        projected = self.in_proj(x_stack)
+        delta, drive_b, drive_c = projected.to(compute).chunk(NUM_INPUT_PROJECTIONS, dim=-1)
+        bias = self.transition_bias(pattern_indices, compute)  # (P, d)
+        gate = torch.sigmoid(bias[:, None, None, :] + delta)
+        drive = drive_b * drive_c
+        shape = (num_patterns * batch, length, self.d_state)
+        state = diagonal_scan(gate.reshape(shape), drive.reshape(shape)).to(compute)
+        if self.out_norm is not None:
+            # Normalisations stay in float32 even where autocast would lower them.
+            with torch.autocast(device_type=state.device.type, enabled=False):
+                state = F.layer_norm(
+                    state,
+                    (self.d_state,),
+                    self.out_norm.weight.to(compute),
+                    self.out_norm.bias.to(compute),
+                    LAYER_NORM_EPS,
+                )
+        out = self.out_proj(state.to(x_stack.dtype))
+        return out.reshape(num_patterns, batch, length, self.channels)
+
+    def forward(
+        self, x_seq: torch.Tensor, distance: Optional[torch.Tensor] = None, pattern_index: int = PATTERN_RASTER
+    ) -> torch.Tensor:
+        """One pattern: ``x_seq (B, L, C)``, ``distance (L,)`` -> ``(B, L, C)``."""
+        if x_seq.dim() != 3:
+            raise ValueError(f"expected x_seq of shape (B, L, C), got {tuple(x_seq.shape)}")
+        stacked_distance = None if distance is None else distance[None]
+        return self.forward_patterns(x_seq[None], stacked_distance, (pattern_index,))[0]
+
+
+def aware_ssm_ref(
+    module: AwareSSM,
+    x_stack: torch.Tensor,
+    distance: Optional[torch.Tensor],
+    pattern_indices: Sequence[int],
+) -> torch.Tensor:
+    """Plain reference of :meth:`AwareSSM.forward_patterns`: one pattern at a time, unfused
+    projections, the combination of A written out, and the loop scan ``diagonal_scan_ref``."""
+    module._check(x_stack, distance, pattern_indices)
+    cfg = module.config
+    d = module.d_state
+    weight, bias = module.in_proj.weight, module.in_proj.bias
+    outputs = []
+    for slot, pattern in enumerate(pattern_indices):
+        x = x_stack[slot]
+        if cfg.distance_decay:
+            lam = F.softplus(module.decay_rho)
+            x = x * torch.exp(-lam * distance[slot])[None, :, None]
+        delta = F.linear(x, weight[:d], bias[:d])
+        drive_b = F.linear(x, weight[d : 2 * d], bias[d : 2 * d])
+        drive_c = F.linear(x, weight[2 * d :], bias[2 * d :])
+        if cfg.direction_aware:
+            w_fw, w_lat, w_bw = module.direction_weights[pattern]
+            transition = (
+                w_fw * module.transition_forward + w_lat * module.transition_lateral + w_bw * module.transition_backward
+            )
+        else:
+            transition = module.transition
+        gate = torch.sigmoid(transition + delta)
+        state = diagonal_scan_ref(gate, drive_b * drive_c)
+        if module.out_norm is not None:
+            state = module.out_norm(state)
+        outputs.append(module.out_proj(state))
+    return torch.stack(outputs)

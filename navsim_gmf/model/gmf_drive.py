@@ -1,0 +1,68 @@
+"""The full GMF-Drive network: backbone -> perception neck -> auxiliary heads and planner.
+
+Input (batched feature dict, as NAVSIM's dataloader or ``compute_trajectory`` builds it):
+``camera_feature`` (B, 3, Hc, Wc), ``lidar_feature`` (B, C, Hl, Wl), ``status_feature`` (B, 8).
+Output: ``trajectory`` (B, P, 3) plus every mode (``mode_trajectories``, ``mode_logits``,
+``mode_anchors``), ``agent_states`` (B, A, 5), ``agent_labels`` (B, A) logits and
+``bev_semantic_map`` (B, 7, 128, 256) logits.
+"""
+
+from __future__ import annotations
+
+from typing import Dict, Mapping
+
+import torch
+from torch import nn
+
+from navsim_gmf.config import GMFDriveConfig
+from navsim_gmf.features.builders import (
+    CAMERA_FEATURE_KEY as CAMERA_KEY,
+    LIDAR_FEATURE_KEY as LIDAR_KEY,
+    STATUS_FEATURE_KEY as STATUS_KEY,
+)
+from navsim_gmf.model.backbone import GMFBackbone
+from navsim_gmf.model.heads import AgentHead, BEVSemanticHead, PerceptionNeck
+from navsim_gmf.model.planner.decoder import TruncatedDiffusionPlanner
+
+
+class GMFDriveModel(nn.Module):
+    """GMF-Drive; ``anchors`` (K, P, 2) in metres become the planner's checkpointed buffer."""
+
+    def __init__(self, config: GMFDriveConfig, anchors: torch.Tensor) -> None:
+        super().__init__()
+        self.config = config
+        self.backbone = GMFBackbone(config.backbone)
+        self.neck = PerceptionNeck(config.neck)
+        self.agent_head = AgentHead(config.agent_head)
+        self.bev_head = BEVSemanticHead(config.bev_head)
+        self.planner = TruncatedDiffusionPlanner(config.planner, anchors)
+
+    def _check_inputs(self, features: Mapping[str, torch.Tensor]) -> None:
+        missing = [key for key in (CAMERA_KEY, LIDAR_KEY, STATUS_KEY) if key not in features]
+        if missing:
+            raise KeyError(f"features lack {missing} (present: {sorted(features)})")
+        camera, lidar = features[CAMERA_KEY], features[LIDAR_KEY]
+        expected_camera = tuple(self.config.features.camera.output_shape)
+        if camera.dim() != 4 or tuple(camera.shape[1:]) != expected_camera:
+            raise ValueError(
+                f"{CAMERA_KEY} must be (B, {', '.join(map(str, expected_camera))}) "
+                f"(features.camera), got {tuple(camera.shape)}"
+            )
+        pillars = self.config.features.pillars
+        expected_lidar = (pillars.num_channels, *pillars.grid_shape)
+        if lidar.dim() != 4 or tuple(lidar.shape[1:]) != expected_lidar:
+            raise ValueError(
+                f"{LIDAR_KEY} must be (B, {', '.join(map(str, expected_lidar))}) for pillar kind "
+                f"{pillars.kind!r}, got {tuple(lidar.shape)} (features built with another config?)"
+            )
+
+    def forward(self, features: Mapping[str, torch.Tensor]) -> Dict[str, torch.Tensor]:  # noqa: D102
+        self._check_inputs(features)
+        status = features[STATUS_KEY].float()
+        backbone = self.backbone(features[CAMERA_KEY], features[LIDAR_KEY])
+        ego_query, agent_queries = self.neck(backbone.bev_feature, status)
+        predictions: Dict[str, torch.Tensor] = {}
+        predictions.update(self.agent_head(agent_queries))
+        predictions.update(self.bev_head(backbone.bev_feature_upscale))
+        predictions.update(self.planner(ego_query, agent_queries, backbone.bev_feature_upscale, status))
+        return predictions

@@ -1,0 +1,284 @@
+"""TransFuser's perception neck and auxiliary heads (agents, BEV semantics).
+
+Shapes (B = batch, D = ``d_model``, A = ``num_agents``):
+
+- :class:`PerceptionNeck`: ``bev_feature (B, 512, 8, 8)``, ``status (B, 8)`` ->
+  ``ego_query (B, 1, D)``, ``agent_queries (B, A, D)``.
+- :class:`AgentHead`: ``agent_queries (B, A, D)`` -> ``{"agent_states": (B, A, 5), "agent_labels": (B, A)}``.
+- :class:`BEVSemanticHead`: ``bev_feature_upscale (B, 64, 64, 64)`` -> ``{"bev_semantic_map": (B, 7, 128, 256)}``.
+
+Attention softmaxes and layer norms run in float32 under autocast (see :class:`Float32MultiheadAttention`
+and :class:`Float32LayerNorm`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Dict, Optional
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+# Agent state layout, as NAVSIM's BoundingBox2DIndex: x, y, heading, length, width.
+AGENT_STATE_DIM = 5
+AGENT_XY = slice(0, 2)
+AGENT_HEADING = 2
+AGENT_SIZE = slice(3, 5)
+BEV_HEAD_MODES = ("front_crop", "transfuser")
+CONV3_PADDING = 1
+
+
+def float32_or_wider(tensor: torch.Tensor) -> torch.Tensor:
+    """Cast half precision to float32; keep float32/float64 (so float64 reference tests stay exact)."""
+    return tensor.to(torch.promote_types(tensor.dtype, torch.float32))
+
+
+class Float32LayerNorm(nn.LayerNorm):
+    """LayerNorm computed in float32 and cast back to the input dtype (safe under fp16 autocast)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # noqa: D102
+        with torch.autocast(device_type=x.device.type, enabled=False):
+            x32 = float32_or_wider(x)
+            weight = None if self.weight is None else self.weight.to(x32.dtype)
+            bias = None if self.bias is None else self.bias.to(x32.dtype)
+            out = F.layer_norm(x32, self.normalized_shape, weight, bias, self.eps)
+        return out.to(x.dtype)
+
+
+class Float32MultiheadAttention(nn.Module):
+    """Multi-head attention whose scores and softmax run in float32 (batch_first).
+
+    Projections run in the autocast dtype; the score matrix, softmax and weighted sum are float32, so
+    fp16 training cannot overflow the logits. Equivalent to ``nn.MultiheadAttention(batch_first=True)``
+    (tested in float64).
+    """
+
+    def __init__(self, d_model: int, num_heads: int, dropout: float = 0.0) -> None:
+        super().__init__()
+        if d_model % num_heads != 0:
+            raise ValueError(f"d_model={d_model} must be divisible by num_heads={num_heads}")
+        self.num_heads = num_heads
+        self.head_dim = d_model // num_heads
+        self.q_proj = nn.Linear(d_model, d_model)
+        self.k_proj = nn.Linear(d_model, d_model)
+        self.v_proj = nn.Linear(d_model, d_model)
+        self.out_proj = nn.Linear(d_model, d_model)
+        self.dropout = dropout
+
+    def forward(
+        self, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor, key_padding_mask: Optional[torch.Tensor] = None
+    ) -> torch.Tensor:
+        """query (B, Lq, D), key/value (B, Lk, D), key_padding_mask (B, Lk) True = ignore -> (B, Lq, D)."""
+        batch, len_q, d_model = query.shape
+        len_k = key.shape[1]
+        q = self.q_proj(query).view(batch, len_q, self.num_heads, self.head_dim).transpose(1, 2)
+        k = self.k_proj(key).view(batch, len_k, self.num_heads, self.head_dim).transpose(1, 2)
+        v = self.v_proj(value).view(batch, len_k, self.num_heads, self.head_dim).transpose(1, 2)
+        with torch.autocast(device_type=query.device.type, enabled=False):
+            scores = float32_or_wider(q) @ float32_or_wider(k).transpose(-1, -2) / math.sqrt(self.head_dim)
+            if key_padding_mask is not None:
+                scores = scores.masked_fill(key_padding_mask[:, None, None, :], float("-inf"))
+            weights = torch.softmax(scores, dim=-1)
+            weights = F.dropout(weights, p=self.dropout, training=self.training)
+            mixed = weights @ float32_or_wider(v)
+        mixed = mixed.to(v.dtype).transpose(1, 2).reshape(batch, len_q, d_model)
+        return self.out_proj(mixed)
+
+
+class TransformerDecoderLayer(nn.Module):
+    """Post-norm decoder layer (self-attention, cross-attention, ReLU FFN), as ``nn.TransformerDecoderLayer``
+    with ``batch_first=True`` but with float32 softmax and norms."""
+
+    def __init__(self, d_model: int, num_heads: int, d_ffn: int, dropout: float) -> None:
+        super().__init__()
+        self.self_attn = Float32MultiheadAttention(d_model, num_heads, dropout)
+        self.cross_attn = Float32MultiheadAttention(d_model, num_heads, dropout)
+        self.linear1 = nn.Linear(d_model, d_ffn)
+        self.linear2 = nn.Linear(d_ffn, d_model)
+        self.norm1 = Float32LayerNorm(d_model)
+        self.norm2 = Float32LayerNorm(d_model)
+        self.norm3 = Float32LayerNorm(d_model)
+        self.dropout = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+        """x (B, L, D), memory (B, M, D) -> (B, L, D)."""
+        x = self.norm1(x + self.dropout(self.self_attn(x, x, x)))
+        x = self.norm2(x + self.dropout(self.cross_attn(x, memory, memory)))
+        ffn = self.linear2(self.dropout(F.relu(self.linear1(x))))
+        return self.norm3(x + self.dropout(ffn))
+
+
+@dataclass
+class PerceptionNeckConfig:
+    """TransFuser's query decoder over the fused 8x8 BEV tokens and the status token."""
+
+    # Channels of the backbone's fused LiDAR-branch map (ResNet-34 stage 4).
+    bev_channels: int = 512
+    # Spatial size of that map (tokens): 8x8 for a 256x256 LiDAR grid at stride 32.
+    bev_token_height: int = 8
+    bev_token_width: int = 8
+    # Status vector: driving command (4) + velocity (2) + acceleration (2).
+    status_dim: int = 8
+    # Transformer width, heads, FFN width, depth and dropout: TransFuser's values (tf_dropout = 0).
+    d_model: int = 256
+    num_heads: int = 8
+    d_ffn: int = 1024
+    num_layers: int = 3
+    dropout: float = 0.0
+    # Agent queries (NAVSIM's 30 bounding-box targets); one ego query is added.
+    num_agents: int = 30
+
+    def __post_init__(self) -> None:
+        for name in ("bev_channels", "bev_token_height", "bev_token_width", "status_dim", "d_model",
+                     "num_heads", "d_ffn", "num_layers", "num_agents"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.d_model % self.num_heads != 0:
+            raise ValueError(f"d_model ({self.d_model}) must be divisible by num_heads ({self.num_heads})")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+
+
+class PerceptionNeck(nn.Module):
+    """64 BEV tokens + 1 status token (learned positional embedding) decoded by 1 + A learned queries."""
+
+    def __init__(self, config: PerceptionNeckConfig) -> None:
+        super().__init__()
+        self.config = config
+        num_tokens = config.bev_token_height * config.bev_token_width + 1
+        self.bev_downscale = nn.Conv2d(config.bev_channels, config.d_model, kernel_size=1)
+        self.status_encoding = nn.Linear(config.status_dim, config.d_model)
+        self.keyval_embedding = nn.Parameter(torch.randn(num_tokens, config.d_model) * config.d_model**-0.5)
+        self.query_embedding = nn.Parameter(torch.randn(1 + config.num_agents, config.d_model) * config.d_model**-0.5)
+        self.layers = nn.ModuleList(
+            TransformerDecoderLayer(config.d_model, config.num_heads, config.d_ffn, config.dropout)
+            for _ in range(config.num_layers)
+        )
+
+    def forward(self, bev_feature: torch.Tensor, status: torch.Tensor) -> "tuple[torch.Tensor, torch.Tensor]":
+        """bev_feature (B, C, h, w), status (B, S) -> ego_query (B, 1, D), agent_queries (B, A, D)."""
+        cfg = self.config
+        expected = (cfg.bev_channels, cfg.bev_token_height, cfg.bev_token_width)
+        if bev_feature.dim() != 4 or tuple(bev_feature.shape[1:]) != expected:
+            raise ValueError(f"bev_feature must be (B, {expected[0]}, {expected[1]}, {expected[2]}), got {tuple(bev_feature.shape)}")
+        if status.dim() != 2 or status.shape != (bev_feature.shape[0], cfg.status_dim):
+            raise ValueError(f"status must be (B={bev_feature.shape[0]}, {cfg.status_dim}), got {tuple(status.shape)}")
+        batch = bev_feature.shape[0]
+        bev_tokens = self.bev_downscale(bev_feature).flatten(2).transpose(1, 2)
+        status_token = self.status_encoding(status)[:, None]
+        keyval = torch.cat([bev_tokens, status_token], dim=1) + self.keyval_embedding[None]
+        queries = self.query_embedding[None].expand(batch, -1, -1)
+        for layer in self.layers:
+            queries = layer(queries, keyval)
+        return queries[:, :1], queries[:, 1:]
+
+
+@dataclass
+class AgentHeadConfig:
+    """TransFuser's per-query box regression and existence logit."""
+
+    d_model: int = 256
+    # Hidden width of the state MLP.
+    d_ffn: int = 1024
+    # Agent centres are squashed to +-this many metres (the agent target's range).
+    xy_range_m: float = 32.0
+
+    def __post_init__(self) -> None:
+        if self.d_model < 1 or self.d_ffn < 1:
+            raise ValueError(f"d_model and d_ffn must be >= 1, got {self.d_model}, {self.d_ffn}")
+        if self.xy_range_m <= 0:
+            raise ValueError(f"xy_range_m must be > 0, got {self.xy_range_m}")
+
+
+class AgentHead(nn.Module):
+    """agent_queries (B, A, D) -> agent_states (B, A, 5) [x, y, heading, length, width], agent_labels (B, A)."""
+
+    def __init__(self, config: AgentHeadConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.mlp_states = nn.Sequential(
+            nn.Linear(config.d_model, config.d_ffn), nn.ReLU(), nn.Linear(config.d_ffn, AGENT_STATE_DIM)
+        )
+        self.mlp_label = nn.Linear(config.d_model, 1)
+
+    def forward(self, agent_queries: torch.Tensor) -> Dict[str, torch.Tensor]:  # noqa: D102
+        raw = self.mlp_states(agent_queries).float()
+        xy = raw[..., AGENT_XY].tanh() * self.config.xy_range_m
+        heading = raw[..., AGENT_HEADING : AGENT_HEADING + 1].tanh() * math.pi
+        states = torch.cat([xy, heading, raw[..., AGENT_SIZE]], dim=-1)
+        labels = self.mlp_label(agent_queries).squeeze(-1).float()
+        return {"agent_states": states, "agent_labels": labels}
+
+
+@dataclass
+class BEVSemanticHeadConfig:
+    """BEV semantic segmentation head on the FPN BEV map."""
+
+    # Channels of the FPN BEV map.
+    in_channels: int = 64
+    # NAVSIM/TransFuser's 7 classes (background, road, walkway, centerline, static, vehicle, pedestrian).
+    num_classes: int = 7
+    # Target grid (pixels): 128 rows (x from 0 to 32 m) x 256 columns (y from -32 to 32 m).
+    output_height: int = 128
+    output_width: int = 256
+    # Metric extent: the map covers x, y in [-map_range_m, map_range_m]; a target pixel is
+    # target_pixel_size_m wide with row 0 at x = 0 (front half only) and column 0 at y = -map_range_m.
+    map_range_m: float = 32.0
+    target_pixel_size_m: float = 0.25
+    # "front_crop": crop the map's front half (x >= 0) before upsampling, so each target pixel sees the
+    # map cell at the same place (our fix). "transfuser": upsample the full +-32 m map onto the
+    # front-half target (the original's spatial mismatch), for ablation.
+    mode: str = "front_crop"
+
+    def __post_init__(self) -> None:
+        for name in ("in_channels", "num_classes", "output_height", "output_width"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.mode not in BEV_HEAD_MODES:
+            raise ValueError(f"mode must be one of {BEV_HEAD_MODES}, got {self.mode!r}")
+        if self.map_range_m <= 0 or self.target_pixel_size_m <= 0:
+            raise ValueError("map_range_m and target_pixel_size_m must be > 0")
+        if self.mode == "front_crop":
+            height_m = self.output_height * self.target_pixel_size_m
+            width_m = self.output_width * self.target_pixel_size_m
+            if not math.isclose(height_m, self.map_range_m) or not math.isclose(width_m, 2 * self.map_range_m):
+                raise ValueError(
+                    f"mode 'front_crop' needs the target to span exactly the map's front half: "
+                    f"output_height*target_pixel_size_m={height_m} m must equal map_range_m={self.map_range_m} "
+                    f"and output_width*target_pixel_size_m={width_m} m must equal 2*map_range_m"
+                )
+
+
+class BEVSemanticHead(nn.Module):
+    """bev_feature_upscale (B, C, H, W) -> {"bev_semantic_map": (B, num_classes, out_h, out_w)} logits."""
+
+    def __init__(self, config: BEVSemanticHeadConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.conv = nn.Conv2d(config.in_channels, config.in_channels, kernel_size=3, padding=CONV3_PADDING)
+        self.classifier = nn.Conv2d(config.in_channels, config.num_classes, kernel_size=1)
+
+    def align_to_target(self, logits: torch.Tensor) -> torch.Tensor:
+        """Map-resolution (B, C, H, W) over +-map_range_m -> target grid (B, C, out_h, out_w).
+
+        In "front_crop" mode the rows with x >= 0 (the upper half: row 0 is behind) are kept, so the
+        crop spans x in [0, R), y in [-R, R) exactly like the target, and a bilinear upsample with
+        align_corners=False maps pixel centres onto cell centres.
+        """
+        size = (self.config.output_height, self.config.output_width)
+        if self.config.mode == "front_crop":
+            height = logits.shape[-2]
+            if height % 2 != 0:
+                raise ValueError(f"front_crop needs an even BEV map height, got {height}")
+            logits = logits[..., height // 2 :, :]
+        return F.interpolate(logits, size=size, mode="bilinear", align_corners=False)
+
+    def forward(self, bev_feature_upscale: torch.Tensor) -> Dict[str, torch.Tensor]:  # noqa: D102
+        if bev_feature_upscale.dim() != 4 or bev_feature_upscale.shape[1] != self.config.in_channels:
+            raise ValueError(
+                f"bev_feature_upscale must be (B, {self.config.in_channels}, H, W), got {tuple(bev_feature_upscale.shape)}"
+            )
+        logits = self.classifier(F.relu(self.conv(bev_feature_upscale)))
+        return {"bev_semantic_map": self.align_to_target(logits)}

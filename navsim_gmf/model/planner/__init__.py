@@ -1,0 +1,1 @@
+"""navsim_gmf.model.planner."""

@@ -1,0 +1,411 @@
+"""The one boundary between ``navsim_gmf`` and NAVSIM / nuplan-devkit.
+
+No other module of the package imports ``navsim`` or ``nuplan``: everything they need from those
+projects comes from here. When NAVSIM imports (``NAVSIM_AVAILABLE``), the names below are NAVSIM's
+and nuplan's own classes, so our builders and agent are real subclasses of NAVSIM's bases and the
+``Trajectory`` we return is the one NAVSIM's scripts pickle. Without NAVSIM they are small local
+stand-ins with the same names, fields and method names, so the package trains and tests on
+duck-typed inputs (the synthetic world) without the NAVSIM stack.
+
+Version differences (NAVSIM v1.1, the navtest PDMS leaderboard, vs v2.x) are confined to
+``NAVSIM_VERSION``, ``abstract_agent_init_kwargs`` and ``make_trajectory``.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import inspect
+import logging
+import math
+from abc import ABC, abstractmethod
+from dataclasses import asdict, dataclass
+from enum import IntEnum
+from typing import Any, Dict, List, Optional, Sequence, Union
+
+import numpy as np
+import torch
+
+VERSION_V1 = "1.1"
+VERSION_V2 = "2"
+# The base-class argument whose presence tells v2 from v1.1 (see docs/navsim_install.md).
+V2_SIGNATURE_PARAMETER = "trajectory_sampling"
+
+# NAVSIM's camera names in SensorConfig / Cameras order.
+CAMERA_NAMES = ("cam_f0", "cam_l0", "cam_l1", "cam_l2", "cam_r0", "cam_r1", "cam_r2", "cam_b0")
+LIDAR_SENSOR_NAME = "lidar_pc"
+# NAVSIM's default trajectory: 4 s at 0.5 s = 8 poses (v1.1's Trajectory default).
+DEFAULT_TIME_HORIZON_S = 4.0
+DEFAULT_INTERVAL_LENGTH_S = 0.5
+# nuplan's tolerance when checking num_poses * interval_length == time_horizon.
+SAMPLING_TOLERANCE = 1e-10
+POSE_DIMENSIONS = 3
+
+logger = logging.getLogger(__name__)
+
+NAVSIM_IMPORT_ERROR: Optional[str] = None
+
+try:
+    from navsim.agents.abstract_agent import AbstractAgent as _NavsimAbstractAgent
+    from navsim.common.dataclasses import SensorConfig as _NavsimSensorConfig
+    from navsim.common.dataclasses import Trajectory as _NavsimTrajectory
+    from navsim.planning.training.abstract_feature_target_builder import (
+        AbstractFeatureBuilder as _NavsimAbstractFeatureBuilder,
+    )
+    from navsim.planning.training.abstract_feature_target_builder import (
+        AbstractTargetBuilder as _NavsimAbstractTargetBuilder,
+    )
+    from nuplan.common.actor_state.state_representation import Point2D as _NuplanPoint2D
+    from nuplan.common.maps.maps_datatypes import SemanticMapLayer as _NuplanSemanticMapLayer
+    from nuplan.planning.simulation.trajectory.trajectory_sampling import (
+        TrajectorySampling as _NuplanTrajectorySampling,
+    )
+except Exception as error:  # noqa: BLE001 - any failure (missing package, env var, broken pin) means "no NAVSIM"
+    # Importing navsim.common.dataclasses pulls in the whole nuplan map stack; a missing optional
+    # dependency there raises ImportError, a broken one can raise anything. Either way we fall
+    # back to the stand-ins and keep the reason for diagnostics.
+    NAVSIM_IMPORT_ERROR = f"{type(error).__name__}: {error}"
+    NAVSIM_AVAILABLE = False
+    if importlib.util.find_spec("navsim") is not None:
+        # Installed but unusable is worth a warning: silently training on stand-ins would hide it.
+        logger.warning("navsim is installed but does not import (%s); using stand-ins", NAVSIM_IMPORT_ERROR)
+else:
+    NAVSIM_AVAILABLE = True
+
+
+class _StandInSemanticMapLayer(IntEnum):
+    """nuplan's ``SemanticMapLayer`` members (same names and values) for use without nuplan."""
+
+    LANE = 0
+    INTERSECTION = 1
+    STOP_LINE = 2
+    TURN_STOP = 3
+    CROSSWALK = 4
+    DRIVABLE_AREA = 5
+    YIELD = 6
+    TRAFFIC_LIGHT = 7
+    STOP_SIGN = 8
+    EXTENDED_PUDO = 9
+    SPEED_BUMP = 10
+    LANE_CONNECTOR = 11
+    BASELINE_PATHS = 12
+    BOUNDARIES = 13
+    WALKWAYS = 14
+    CARPARK_AREA = 15
+    PUDO = 16
+    ROADBLOCK = 17
+    ROADBLOCK_CONNECTOR = 18
+
+
+@dataclass(frozen=True)
+class _StandInPoint2D:
+    """The query point handed to ``map_api.get_proximal_map_objects`` (nuplan's Point2D fields)."""
+
+    x: float
+    y: float
+
+
+@dataclass
+class _StandInTrajectorySampling:
+    """nuplan's ``TrajectorySampling``: any two of the three fields determine the third."""
+
+    num_poses: Optional[int] = None
+    time_horizon: Optional[float] = None
+    interval_length: Optional[float] = None
+
+    def __post_init__(self) -> None:
+        given = [v is not None for v in (self.num_poses, self.time_horizon, self.interval_length)]
+        if sum(given) < 2:
+            raise ValueError(
+                "TrajectorySampling needs two of num_poses, time_horizon, interval_length; got "
+                f"num_poses={self.num_poses}, time_horizon={self.time_horizon}, "
+                f"interval_length={self.interval_length}"
+            )
+        if self.num_poses is not None and (int(self.num_poses) != self.num_poses or self.num_poses < 1):
+            raise ValueError(f"TrajectorySampling.num_poses must be a positive int, got {self.num_poses}")
+        if self.interval_length is not None and not self.interval_length > 0:
+            raise ValueError(
+                f"TrajectorySampling.interval_length must be > 0, got {self.interval_length}"
+            )
+        if self.time_horizon is not None and not self.time_horizon > 0:
+            raise ValueError(f"TrajectorySampling.time_horizon must be > 0, got {self.time_horizon}")
+        if self.num_poses is None:
+            ratio = self.time_horizon / self.interval_length
+            if abs(ratio - round(ratio)) > SAMPLING_TOLERANCE * max(1.0, ratio):
+                raise ValueError(
+                    f"TrajectorySampling.time_horizon ({self.time_horizon}) must be a multiple of "
+                    f"interval_length ({self.interval_length})"
+                )
+            self.num_poses = int(round(ratio))
+        elif self.time_horizon is None:
+            self.time_horizon = float(self.num_poses * self.interval_length)
+        elif self.interval_length is None:
+            self.interval_length = float(self.time_horizon / self.num_poses)
+        elif not math.isclose(
+            self.num_poses, self.time_horizon / self.interval_length, abs_tol=SAMPLING_TOLERANCE
+        ):
+            raise ValueError(
+                f"TrajectorySampling: num_poses ({self.num_poses}) != time_horizon "
+                f"({self.time_horizon}) / interval_length ({self.interval_length})"
+            )
+        self.num_poses = int(self.num_poses)
+
+    @property
+    def step_time(self) -> float:
+        """[s] time between two poses."""
+        return float(self.interval_length)
+
+
+def _default_sampling() -> Any:
+    return TrajectorySampling(
+        time_horizon=DEFAULT_TIME_HORIZON_S, interval_length=DEFAULT_INTERVAL_LENGTH_S
+    )
+
+
+@dataclass
+class _StandInTrajectory:
+    """NAVSIM's ``Trajectory``: poses (num_poses, 3) x, y, heading in the ego rear-axle frame."""
+
+    poses: np.ndarray
+    trajectory_sampling: Any = None
+
+    def __post_init__(self) -> None:
+        if self.trajectory_sampling is None:
+            self.trajectory_sampling = _default_sampling()
+        poses = np.asarray(self.poses)
+        if poses.ndim != 2 or poses.shape[1] != POSE_DIMENSIONS:
+            raise ValueError(f"Trajectory.poses must be (num_poses, 3), got shape {poses.shape}")
+        if poses.shape[0] != self.trajectory_sampling.num_poses:
+            raise ValueError(
+                f"Trajectory.poses has {poses.shape[0]} poses but trajectory_sampling.num_poses is "
+                f"{self.trajectory_sampling.num_poses}"
+            )
+
+
+@dataclass
+class _StandInSensorConfig:
+    """NAVSIM's ``SensorConfig``: per sensor ``True``/``False`` or the history indices to load."""
+
+    cam_f0: Union[bool, List[int]]
+    cam_l0: Union[bool, List[int]]
+    cam_l1: Union[bool, List[int]]
+    cam_l2: Union[bool, List[int]]
+    cam_r0: Union[bool, List[int]]
+    cam_r1: Union[bool, List[int]]
+    cam_r2: Union[bool, List[int]]
+    cam_b0: Union[bool, List[int]]
+    lidar_pc: Union[bool, List[int]]
+
+    def get_sensors_at_iteration(self, iteration: int) -> List[str]:
+        """Names of the sensors loaded at history index ``iteration``."""
+        names = []
+        for name, include in asdict(self).items():
+            if (isinstance(include, bool) and include) or (
+                isinstance(include, list) and iteration in include
+            ):
+                names.append(name)
+        return names
+
+    @classmethod
+    def build_all_sensors(cls, include: Union[bool, List[int]] = True) -> "_StandInSensorConfig":
+        """Every sensor with the same specification."""
+        return cls(**{name: include for name in CAMERA_NAMES + (LIDAR_SENSOR_NAME,)})
+
+    @classmethod
+    def build_no_sensors(cls) -> "_StandInSensorConfig":
+        """No sensor at all."""
+        return cls.build_all_sensors(include=False)
+
+
+class _StandInAbstractFeatureBuilder:
+    """NAVSIM's ``AbstractFeatureBuilder`` interface."""
+
+    def __init__(self) -> None:
+        pass
+
+    @abstractmethod
+    def get_unique_name(self) -> str:
+        """Unique name of the feature (NAVSIM's cache file name)."""
+
+    @abstractmethod
+    def compute_features(self, agent_input: Any) -> Dict[str, torch.Tensor]:
+        """Unbatched feature tensors from an AgentInput (no ground truth)."""
+
+
+class _StandInAbstractTargetBuilder:
+    """NAVSIM's ``AbstractTargetBuilder`` interface."""
+
+    def __init__(self) -> None:
+        pass
+
+    @abstractmethod
+    def get_unique_name(self) -> str:
+        """Unique name of the target (NAVSIM's cache file name)."""
+
+    @abstractmethod
+    def compute_targets(self, scene: Any) -> Dict[str, torch.Tensor]:
+        """Unbatched target tensors from a Scene (with ground truth)."""
+
+
+class _StandInAbstractAgent(torch.nn.Module, ABC):
+    """NAVSIM's ``AbstractAgent`` (an ``nn.Module``) with v2's optional ``trajectory_sampling``."""
+
+    def __init__(self, trajectory_sampling: Any = None, requires_scene: bool = False) -> None:
+        super().__init__()
+        self.requires_scene = requires_scene
+        self._trajectory_sampling = trajectory_sampling
+
+    @abstractmethod
+    def name(self) -> str:
+        """Name of the agent."""
+
+    @abstractmethod
+    def get_sensor_config(self) -> Any:
+        """The SensorConfig the data loader reads."""
+
+    @abstractmethod
+    def initialize(self) -> None:
+        """Called once per worker before inference (loads the checkpoint)."""
+
+    def forward(self, features: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+        raise NotImplementedError
+
+    def get_feature_builders(self) -> List[Any]:
+        raise NotImplementedError("No feature builders. Agent does not support training.")
+
+    def get_target_builders(self) -> List[Any]:
+        raise NotImplementedError("No target builders. Agent does not support training.")
+
+    def compute_trajectory(self, agent_input: Any) -> Any:
+        """NAVSIM's default: run every feature builder, batch of 1, forward without gradients."""
+        self.eval()
+        features: Dict[str, torch.Tensor] = {}
+        for builder in self.get_feature_builders():
+            features.update(builder.compute_features(agent_input))
+        features = {key: value.unsqueeze(0) for key, value in features.items()}
+        with torch.no_grad():
+            poses = self.forward(features)["trajectory"].squeeze(0).numpy()
+        return make_trajectory(poses, self._trajectory_sampling)
+
+    def compute_loss(
+        self,
+        features: Dict[str, torch.Tensor],
+        targets: Dict[str, torch.Tensor],
+        predictions: Dict[str, torch.Tensor],
+    ) -> torch.Tensor:
+        raise NotImplementedError("No loss. Agent does not support training.")
+
+    def get_optimizers(self) -> Any:
+        raise NotImplementedError("No optimizers. Agent does not support training.")
+
+    def get_training_callbacks(self) -> List[Any]:
+        return []
+
+
+if NAVSIM_AVAILABLE:
+    AbstractAgent = _NavsimAbstractAgent
+    AbstractFeatureBuilder = _NavsimAbstractFeatureBuilder
+    AbstractTargetBuilder = _NavsimAbstractTargetBuilder
+    SensorConfig = _NavsimSensorConfig
+    Trajectory = _NavsimTrajectory
+    TrajectorySampling = _NuplanTrajectorySampling
+    SemanticMapLayer = _NuplanSemanticMapLayer
+    Point2D = _NuplanPoint2D
+    _init_parameters = inspect.signature(_NavsimAbstractAgent.__init__).parameters
+    NAVSIM_VERSION: Optional[str] = (
+        VERSION_V2 if V2_SIGNATURE_PARAMETER in _init_parameters else VERSION_V1
+    )
+else:
+    AbstractAgent = _StandInAbstractAgent
+    AbstractFeatureBuilder = _StandInAbstractFeatureBuilder
+    AbstractTargetBuilder = _StandInAbstractTargetBuilder
+    SensorConfig = _StandInSensorConfig
+    Trajectory = _StandInTrajectory
+    TrajectorySampling = _StandInTrajectorySampling
+    SemanticMapLayer = _StandInSemanticMapLayer
+    Point2D = _StandInPoint2D
+    NAVSIM_VERSION = None
+
+
+def make_point(x: float, y: float) -> Any:
+    """The point type the map API expects (nuplan's Point2D, or the local stand-in)."""
+    return Point2D(float(x), float(y))
+
+
+def make_trajectory(poses: np.ndarray, sampling: Any = None) -> Any:
+    """NAVSIM's ``Trajectory`` (or the stand-in) holding ``poses`` as a float32 numpy array.
+
+    :param poses: (num_poses, 3) x, y, heading in the ego rear-axle frame (numpy or torch).
+    :param sampling: a TrajectorySampling; None = the NAVSIM default (4 s at 0.5 s), which then
+        requires 8 poses. v1.1 gets ``Trajectory(poses)`` when sampling is None, as its scripts
+        expect; v2 (and a given sampling on either version) gets ``Trajectory(poses, sampling)``.
+    :raises ValueError: for poses that are not (num_poses, 3) or do not match the sampling.
+    """
+    if isinstance(poses, torch.Tensor):
+        poses = poses.detach().cpu().numpy()
+    # The submission server unpickles without torch or this package: plain float32 numpy only.
+    poses = np.ascontiguousarray(np.asarray(poses, dtype=np.float32))
+    if poses.ndim != 2 or poses.shape[1] != POSE_DIMENSIONS:
+        raise ValueError(f"make_trajectory: poses must be (num_poses, 3), got shape {poses.shape}")
+    expected = sampling.num_poses if sampling is not None else _default_sampling().num_poses
+    if poses.shape[0] != expected:
+        raise ValueError(
+            f"make_trajectory: {poses.shape[0]} poses but the trajectory sampling has {expected}"
+        )
+    if sampling is None and NAVSIM_VERSION == VERSION_V1:
+        return Trajectory(poses)
+    return Trajectory(poses, sampling if sampling is not None else _default_sampling())
+
+
+def abstract_agent_init_kwargs(trajectory_sampling: Any) -> Dict[str, Any]:
+    """Keyword arguments for ``AbstractAgent.__init__`` on the NAVSIM version present.
+
+    v1.1's base takes no sampling; v2's requires it; the stand-in accepts it (so the agent can read
+    ``self._trajectory_sampling`` everywhere except under v1.1, where it must store it itself).
+    """
+    if NAVSIM_VERSION == VERSION_V1:
+        return {}
+    if trajectory_sampling is None:
+        trajectory_sampling = _default_sampling()
+    return {V2_SIGNATURE_PARAMETER: trajectory_sampling}
+
+
+def build_sensor_config(cameras: Sequence[str], lidar: bool, history_index: int) -> Any:
+    """A SensorConfig loading ``cameras`` (and the LiDAR if ``lidar``) at one history index only.
+
+    :param cameras: names among CAMERA_NAMES (e.g. ("cam_l0", "cam_f0", "cam_r0")).
+    :param lidar: whether to load the merged LiDAR cloud.
+    :param history_index: index into the history frames (3 = the current frame of NAVSIM's
+        default 4-frame history).
+    :raises ValueError: for an unknown camera name or a negative history index.
+    """
+    unknown = [name for name in cameras if name not in CAMERA_NAMES]
+    if unknown:
+        raise ValueError(f"build_sensor_config: unknown cameras {unknown}; known: {CAMERA_NAMES}")
+    if int(history_index) != history_index or history_index < 0:
+        raise ValueError(f"build_sensor_config: history_index must be an int >= 0, got {history_index}")
+    steps = [int(history_index)]
+    fields = {name: (list(steps) if name in cameras else False) for name in CAMERA_NAMES}
+    fields[LIDAR_SENSOR_NAME] = list(steps) if lidar else False
+    return SensorConfig(**fields)
+
+
+__all__ = [
+    "NAVSIM_AVAILABLE",
+    "NAVSIM_VERSION",
+    "NAVSIM_IMPORT_ERROR",
+    "VERSION_V1",
+    "VERSION_V2",
+    "CAMERA_NAMES",
+    "AbstractAgent",
+    "AbstractFeatureBuilder",
+    "AbstractTargetBuilder",
+    "SensorConfig",
+    "Trajectory",
+    "TrajectorySampling",
+    "SemanticMapLayer",
+    "Point2D",
+    "make_point",
+    "make_trajectory",
+    "abstract_agent_init_kwargs",
+    "build_sensor_config",
+]

@@ -1,0 +1,249 @@
+"""Writes simulated logs in NAVSIM's on-disk format (v1.1 `SceneLoader` reads them unchanged).
+
+```
+<out>/navsim_logs/<split>/<log_name>.pkl        pickled list of per-frame dicts (2 Hz)
+<out>/sensor_blobs/<split>/<log_name>/CAM_F0/<token>.jpg ... CAM_B0
+<out>/sensor_blobs/<split>/<log_name>/MergedPointCloud/<token>.pcd
+<out>/maps/                                       NUPLAN_MAPS_ROOT (written by generate_split)
+```
+Frame dict keys are exactly those NAVSIM reads (see `FRAME_KEYS`). Annotations, LiDAR points and
+camera extrinsics are in the ego rear-axle frame of their frame; poses and the map are global.
+"""
+
+from __future__ import annotations
+
+import pickle
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Tuple
+
+import cv2
+import numpy as np
+from shapely.geometry import box as shapely_box
+from shapely.strtree import STRtree
+
+from navsim_gmf.synth.cameras import (
+    CAMERA_NAMES, CameraConfig, GroundScene, build_camera_rig, class_color, encode_jpeg, render_camera,
+)
+from navsim_gmf.synth.lidar import LidarConfig, encode_pcd, scan
+from navsim_gmf.synth.roadmap import MAP_LOCATION_ORIGINS, RoadMap
+from navsim_gmf.synth.world import LogSimulation
+
+FRAME_KEYS = ("token", "timestamp", "log_name", "scene_token", "map_location", "roadblock_ids",
+              "traffic_lights", "ego2global_translation", "ego2global_rotation", "ego_dynamic_state",
+              "driving_command", "cams", "lidar_path", "anns")
+ANNOTATION_KEYS = ("gt_boxes", "gt_names", "gt_velocity_3d", "instance_tokens", "track_tokens")
+LIDAR_FOLDER = "MergedPointCloud"
+FRAME_INTERVAL_US = 500_000
+LOG_START_US = 1_630_000_000_000_000  # an epoch in 2021, like nuPlan's logs
+LOG_SPACING_US = 3_600_000_000  # logs one hour apart
+PAINT_HALF_WIDTH_M = 0.1  # lane markings are 0.2 m wide
+SURFACE_RASTER_RES_M = 0.1  # LiDAR surface lookup resolution: half a lane-marking width
+MARKING_SIMPLIFY_M = 0.05  # polyline simplification before drawing (speed, invisible at this size)
+LIDAR_REFLECTIVITY = {"vehicle": "intensity_vehicle", "pedestrian": "intensity_pedestrian",
+                      "traffic_cone": "intensity_static", "barrier": "intensity_static"}
+
+
+@dataclass
+class WriterConfig:
+    """What to write per frame."""
+
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    lidar: LidarConfig = field(default_factory=LidarConfig)
+    map_location: str = "us-nv-las-vegas-strip"
+    annotation_radius_m: float = 80.0  # objects farther from the ego are not annotated
+    write_cameras: bool = True
+    write_lidar: bool = True
+
+    def __post_init__(self) -> None:
+        if self.map_location not in MAP_LOCATION_ORIGINS:
+            raise ValueError(f"map_location must be one of {sorted(MAP_LOCATION_ORIGINS)}, got {self.map_location!r}")
+        if self.annotation_radius_m <= 0:
+            raise ValueError("annotation_radius_m must be > 0")
+
+
+def yaw_to_quaternion(yaw: float) -> np.ndarray:
+    """(w, x, y, z) of a rotation about z, NAVSIM's ego2global_rotation order."""
+    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+
+
+def global_to_ego(pose: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    rel = xy - pose[:2]
+    return np.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1]], -1)
+
+
+def ego_to_global(pose: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    return np.stack([c * xy[..., 0] - s * xy[..., 1] + pose[0], s * xy[..., 0] + c * xy[..., 1] + pose[1]], -1)
+
+
+class SurfaceRaster:
+    """Sidewalk and lane-paint masks of the whole map at `SURFACE_RASTER_RES_M` (LiDAR intensities)."""
+
+    def __init__(self, walkways, markings):
+        geoms = list(walkways) + [m for m, _ in markings]
+        bounds = np.array([g.bounds for g in geoms])
+        self.x0, self.y0 = bounds[:, 0].min() - 1.0, bounds[:, 1].min() - 1.0
+        width = int(np.ceil((bounds[:, 2].max() + 1.0 - self.x0) / SURFACE_RASTER_RES_M))
+        height = int(np.ceil((bounds[:, 3].max() + 1.0 - self.y0) / SURFACE_RASTER_RES_M))
+        self.walk = np.zeros((height, width), np.uint8)
+        self.paint = np.zeros((height, width), np.uint8)
+        for polygon in walkways:
+            for ring in _polygon_rings(polygon):
+                cv2.fillPoly(self.walk, [self._pixels(ring)], 1)
+        thickness = max(1, int(round(2 * PAINT_HALF_WIDTH_M / SURFACE_RASTER_RES_M)))
+        for line, _ in markings:
+            cv2.polylines(self.paint, [self._pixels(np.asarray(line.coords))], False, 1, thickness)
+
+    def _pixels(self, xy: np.ndarray) -> np.ndarray:
+        return np.round((xy - [self.x0, self.y0]) / SURFACE_RASTER_RES_M).astype(np.int32)
+
+    def classify(self, xy: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """(on_sidewalk, on_paint) boolean masks of local-frame points (K, 2)."""
+        col = np.round((xy[:, 0] - self.x0) / SURFACE_RASTER_RES_M).astype(np.int64)
+        row = np.round((xy[:, 1] - self.y0) / SURFACE_RASTER_RES_M).astype(np.int64)
+        inside = (row >= 0) & (row < self.walk.shape[0]) & (col >= 0) & (col < self.walk.shape[1])
+        row, col = np.where(inside, row, 0), np.where(inside, col, 0)
+        return (self.walk[row, col] > 0) & inside, (self.paint[row, col] > 0) & inside
+
+
+class _MapIndex:
+    """Spatial index over the map geometry the sensors see (local frame)."""
+
+    def __init__(self, road_map: RoadMap):
+        self.walkways = list(road_map.walkways.values())
+        self.roads = ([g.polygon for g in road_map.lane_groups.values()] + list(road_map.intersections.values())
+                      + list(road_map.generic_drivable_areas.values()) + list(road_map.carpark_areas.values()))
+        self.crosswalks = list(road_map.crosswalks.values())
+        lane_boundaries = set()
+        for lane in road_map.lanes.values():
+            lane_boundaries.update((lane.left_boundary_fid, lane.right_boundary_fid))
+        self.markings = [(road_map.boundaries[f][0].simplify(MARKING_SIMPLIFY_M), road_map.boundaries[f][1])
+                         for f in sorted(lane_boundaries)]
+        self.surface = SurfaceRaster(self.walkways, self.markings)
+        self.trees = {name: STRtree(geoms) for name, geoms in (
+            ("walkways", self.walkways), ("roads", self.roads), ("crosswalks", self.crosswalks),
+            ("markings", [m for m, _ in self.markings]))}
+
+    def near(self, name: str, centre: np.ndarray, radius: float) -> List[int]:
+        query = shapely_box(centre[0] - radius, centre[1] - radius, centre[0] + radius, centre[1] + radius)
+        return sorted(int(i) for i in self.trees[name].query(query))
+
+
+def _polygon_rings(polygon) -> List[np.ndarray]:
+    geoms = getattr(polygon, "geoms", [polygon])
+    return [np.asarray(g.exterior.coords)[:-1] for g in geoms]
+
+
+def write_log(sim: LogSimulation, out_root: Path, split: str, log_name: str, log_index: int,
+              config: WriterConfig, rng: np.random.Generator) -> Path:
+    """Writes one simulated log (pickle + sensor blobs); returns the pickle path."""
+    origin = np.array(MAP_LOCATION_ORIGINS[config.map_location])
+    blobs = Path(out_root) / "sensor_blobs" / split
+    logs_dir = Path(out_root) / "navsim_logs" / split
+    logs_dir.mkdir(parents=True, exist_ok=True)
+    rig = build_camera_rig(config.camera)
+    index = _MapIndex(sim.road_map)
+    scene_token = "".join(f"{int(b):02x}" for b in rng.integers(0, 256, 8))
+    radius = max(config.camera.render_radius_m, config.lidar.max_range_m)
+    frames: List[Dict] = []
+    for frame_index, state in enumerate(sim.frames):
+        token = "".join(f"{int(b):02x}" for b in rng.integers(0, 256, 8))
+        pose = state.ego_pose
+        boxes_local = state.boxes
+        distance = np.linalg.norm(boxes_local[:, :2] - pose[:2], axis=1) if len(boxes_local) else np.zeros(0)
+        visible = distance <= config.annotation_radius_m
+        boxes = boxes_local[visible].copy()
+        boxes[:, :2] = global_to_ego(pose, boxes[:, :2])
+        boxes[:, 6] = np.angle(np.exp(1j * (boxes[:, 6] - pose[2])))
+        velocity = state.velocities[visible].copy()
+        velocity[:, :2] = global_to_ego(np.array([0.0, 0.0, pose[2]]), velocity[:, :2])
+        names = [n for n, v in zip(state.names, visible) if v]
+        tracks = [t for t, v in zip(state.track_tokens, visible) if v]
+        instance_tokens = ["".join(f"{int(b):02x}" for b in rng.integers(0, 256, 8)) for _ in names]
+        lidar_rel = f"{log_name}/{LIDAR_FOLDER}/{token}.pcd"
+        if config.write_lidar:
+            reflect = np.array([getattr(config.lidar, LIDAR_REFLECTIVITY[n]) for n in names])
+
+            def surface(xy_ego: np.ndarray, _pose=pose):
+                return index.surface.classify(ego_to_global(_pose, xy_ego))
+
+            points = scan(config.lidar, boxes, reflect, surface, rng)
+            path = blobs / lidar_rel
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(encode_pcd(points))
+        cams = {}
+        scene = None
+        if config.write_cameras:
+            def ego_rings(name):
+                rings = []
+                for i in index.near(name, pose[:2], config.camera.render_radius_m):
+                    rings += [global_to_ego(pose, r) for r in _polygon_rings(getattr(index, name)[i])]
+                return rings
+
+            markings = [(global_to_ego(pose, np.asarray(index.markings[i][0].coords)), index.markings[i][1])
+                        for i in index.near("markings", pose[:2], config.camera.render_radius_m)]
+            near = np.linalg.norm(boxes[:, :2], axis=1) <= config.camera.render_radius_m
+            scene = GroundScene(ego_rings("walkways"), ego_rings("roads"), ego_rings("crosswalks"), markings,
+                                boxes[near], [class_color(n, t) for n, t, k in zip(names, tracks, near) if k])
+        for name in CAMERA_NAMES:
+            camera = rig[name]
+            rel = f"{log_name}/{name}/{token}.jpg"
+            if scene is not None:
+                path = blobs / rel
+                path.parent.mkdir(parents=True, exist_ok=True)
+                path.write_bytes(encode_jpeg(render_camera(camera, scene)))
+            cams[name] = {
+                "data_path": rel,
+                "sensor2lidar_rotation": camera.sensor2lidar_rotation.copy(),
+                "sensor2lidar_translation": camera.sensor2lidar_translation.copy(),
+                "cam_intrinsic": camera.intrinsics.copy(),
+                "distortion": camera.distortion.copy(),
+            }
+        frames.append({
+            "token": token,
+            "timestamp": int(LOG_START_US + log_index * LOG_SPACING_US + frame_index * FRAME_INTERVAL_US),
+            "log_name": log_name,
+            "scene_token": scene_token,
+            "map_location": config.map_location,
+            "roadblock_ids": [str(r) for r in state.roadblock_ids],
+            "traffic_lights": [],
+            "ego2global_translation": np.array([pose[0] + origin[0], pose[1] + origin[1], 0.0]),
+            "ego2global_rotation": yaw_to_quaternion(float(pose[2])),
+            "ego_dynamic_state": np.array([state.ego_velocity[0], state.ego_velocity[1],
+                                           state.ego_acceleration[0], state.ego_acceleration[1]]),
+            "driving_command": state.driving_command.astype(np.int64),
+            "cams": cams,
+            "lidar_path": lidar_rel,
+            "anns": {
+                "gt_boxes": boxes.astype(np.float32).reshape(-1, 7),
+                "gt_names": names,
+                "gt_velocity_3d": velocity.astype(np.float32).reshape(-1, 3),
+                "instance_tokens": instance_tokens,
+                "track_tokens": tracks,
+            },
+        })
+    pkl = logs_dir / f"{log_name}.pkl"
+    with open(pkl, "wb") as handle:
+        pickle.dump(frames, handle, protocol=4)  # protocol 4: readable by NAVSIM's Python 3.9
+    return pkl
+
+
+def render_frame_images(sim: LogSimulation, frame_index: int, config: WriterConfig,
+                        cameras: Tuple[str, ...] = ("CAM_F0",)) -> Dict[str, np.ndarray]:
+    """Renders selected cameras of one frame without writing (previews, tests)."""
+    state = sim.frames[frame_index]
+    pose = state.ego_pose
+    index = _MapIndex(sim.road_map)
+    boxes = state.boxes.copy()
+    boxes[:, :2] = global_to_ego(pose, boxes[:, :2])
+    boxes[:, 6] = boxes[:, 6] - pose[2]
+    rings = lambda name: [global_to_ego(pose, r) for i in index.near(name, pose[:2], config.camera.render_radius_m)  # noqa: E731
+                          for r in _polygon_rings(getattr(index, name)[i])]
+    markings = [(global_to_ego(pose, np.asarray(index.markings[i][0].coords)), index.markings[i][1])
+                for i in index.near("markings", pose[:2], config.camera.render_radius_m)]
+    scene = GroundScene(rings("walkways"), rings("roads"), rings("crosswalks"), markings, boxes,
+                        [class_color(n, t) for n, t in zip(state.names, state.track_tokens)])
+    rig = build_camera_rig(config.camera)
+    return {name: render_camera(rig[name], scene) for name in cameras}

@@ -1,0 +1,213 @@
+"""The agent adapter: forward/loss/backward for every variant, training, checkpoints, anchors."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from navsim_gmf import navsim_api
+from navsim_gmf.agent import AnchorsMissingError, GMFDriveAgent
+from navsim_gmf.checkpoint import CheckpointMismatchError
+from navsim_gmf.config import resolve_config
+from navsim_gmf.model.fusion.registry import FUSION_VARIANTS
+from navsim_gmf.model.planner.anchors import save_anchors
+from navsim_gmf.presets import preset
+
+BATCH = 2
+
+
+def tiny_config(**overrides):
+    config = preset("small_cpu")
+    config["use_builtin_anchors"] = True
+    for dotted, value in overrides.items():
+        node = config
+        *parents, leaf = dotted.split(".")
+        for key in parents:
+            node = node.setdefault(key, {})
+        node[leaf] = value
+    return config
+
+
+def fake_batch(agent: GMFDriveAgent, batch: int = BATCH, seed: int = 0):
+    generator = torch.Generator().manual_seed(seed)
+    cfg = agent.config
+    pillars = cfg.features.pillars
+    features = {
+        "camera_feature": torch.rand(batch, *cfg.features.camera.output_shape, generator=generator),
+        "lidar_feature": torch.rand(batch, pillars.num_channels, *pillars.grid_shape, generator=generator),
+        "status_feature": torch.rand(batch, 8, generator=generator),
+    }
+    steps = torch.arange(1, 9, dtype=torch.float32)
+    trajectory = torch.stack([steps * 2.0, 0.1 * steps, torch.zeros(8)], dim=-1)
+    targets = {
+        "trajectory": trajectory.expand(batch, -1, -1).clone(),
+        "agent_states": torch.rand(batch, 30, 5, generator=generator) * 10,
+        "agent_labels": torch.rand(batch, 30, generator=generator) > 0.8,
+        "bev_semantic_map": torch.randint(0, 7, (batch, 128, 256), generator=generator),
+    }
+    return features, targets
+
+
+@pytest.fixture(scope="module")
+def agent():
+    torch.manual_seed(0)
+    return GMFDriveAgent(tiny_config())
+
+
+def test_forward_outputs_and_loss_components(agent):
+    features, targets = fake_batch(agent)
+    agent.train()
+    predictions = agent(features)
+    assert predictions["trajectory"].shape == (BATCH, 8, 3)
+    assert predictions["mode_trajectories"].shape == (BATCH, 2, 20, 8, 3)
+    assert predictions["bev_semantic_map"].shape == (BATCH, 7, 128, 256)
+    loss = agent.compute_loss(features, targets, predictions)
+    assert loss.ndim == 0 and torch.isfinite(loss)
+    assert {"trajectory", "agent_class", "agent_box", "bev_semantic"} <= set(agent.last_loss_components)
+
+
+@pytest.mark.parametrize("variant", FUSION_VARIANTS)
+def test_every_variant_trains_with_gradients_everywhere(variant):
+    torch.manual_seed(0)
+    agent = GMFDriveAgent(tiny_config(**{"backbone.fusion.variant": variant}))
+    features, targets = fake_batch(agent)
+    agent.train()
+    loss = agent.compute_loss(features, targets, agent(features))
+    loss.backward()
+    # DDP without find_unused_parameters needs a gradient on every parameter of the variant.
+    missing = [name for name, p in agent.named_parameters() if p.requires_grad and p.grad is None]
+    assert not missing, missing[:5]
+
+
+@pytest.mark.parametrize("kind,channels", [("8d", 8), ("histogram", 1)])
+def test_pillar_kinds_change_lidar_channels(kind, channels):
+    agent = GMFDriveAgent(tiny_config(**{"features.pillars.kind": kind, "backbone.lidar_in_channels": channels}))
+    features, _ = fake_batch(agent)
+    assert features["lidar_feature"].shape[1] == channels
+    agent.eval()
+    with torch.no_grad():
+        assert agent(features)["trajectory"].shape == (BATCH, 8, 3)
+
+
+def test_optimisation_step_reduces_loss_on_fixed_batch():
+    torch.manual_seed(0)
+    agent = GMFDriveAgent(tiny_config(**{"optimizer.lr": 1e-3}))
+    features, targets = fake_batch(agent)
+    optimizer = agent.get_optimizers()["optimizer"]
+    agent.train()
+    losses = []
+    for _ in range(4):
+        # Same diffusion noise every step: the comparison measures learning, not noise.
+        torch.manual_seed(1)
+        loss = agent.compute_loss(features, targets, agent(features))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+    assert losses[-1] < losses[0], losses
+
+
+@pytest.mark.parametrize("steps", [1, 2, 3])
+def test_ddim_steps_give_finite_batch1_cpu_plans(agent, steps):
+    agent.eval()
+    features, _ = fake_batch(agent, batch=1)
+    with torch.no_grad():
+        predictions = agent.model.planner  # the planner accepts the step count directly
+        out = agent.model.backbone(features["camera_feature"], features["lidar_feature"])
+        ego, agents = agent.model.neck(out.bev_feature, features["status_feature"])
+        plan = predictions(ego, agents, out.bev_feature_upscale, features["status_feature"], num_inference_steps=steps)
+    assert plan["trajectory"].shape == (1, 8, 3)
+    assert torch.isfinite(plan["trajectory"]).all()
+
+
+def test_checkpoint_round_trip_gives_identical_trajectories(agent, tmp_path):
+    features, _ = fake_batch(agent, batch=1, seed=3)
+    agent.eval()
+    with torch.no_grad():
+        expected = agent(features)["trajectory"]
+    path = tmp_path / "epoch=0-step=1.ckpt"
+    torch.save({"state_dict": {f"agent.{k}": v for k, v in agent.state_dict().items()}}, path)
+    restored = GMFDriveAgent(tiny_config(use_builtin_anchors=False), checkpoint_path=str(path))
+    with pytest.raises(AnchorsMissingError, match="navsim-gmf anchors"):
+        restored.get_optimizers()
+    restored.initialize()
+    restored.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(restored(features)["trajectory"], expected, rtol=0, atol=0)
+    torch.testing.assert_close(restored.model.planner.anchors, agent.model.planner.anchors)
+
+
+def test_mismatched_checkpoint_lists_the_key_diff(agent, tmp_path):
+    path = tmp_path / "sa.ckpt"
+    sa_agent = GMFDriveAgent(tiny_config(**{"backbone.fusion.variant": "sa"}))
+    torch.save({"state_dict": {f"agent.{k}": v for k, v in sa_agent.state_dict().items()}}, path)
+    target = GMFDriveAgent(tiny_config(), checkpoint_path=str(path))
+    with pytest.raises(CheckpointMismatchError) as info:
+        target.initialize()
+    assert info.value.missing and info.value.unexpected
+    assert "missing" in str(info.value) and "unexpected" in str(info.value)
+
+
+def test_anchor_file_is_required_to_train(tmp_path):
+    config = tiny_config(use_builtin_anchors=False)
+    agent = GMFDriveAgent(config)
+    features, _ = fake_batch(agent)
+    agent.train()
+    with pytest.raises(AnchorsMissingError, match="anchors_path"):
+        agent(features)
+    anchors = np.cumsum(np.ones((20, 8, 2), np.float32), axis=1) * np.linspace(0.5, 2, 20)[:, None, None]
+    path = tmp_path / "anchors.npy"
+    save_anchors(path, anchors)
+    trained = GMFDriveAgent({**config, "anchors_path": str(path)})
+    np.testing.assert_allclose(trained.model.planner.anchors.numpy(), anchors)
+    wrong = tmp_path / "wrong.npy"
+    save_anchors(wrong, anchors[:5])
+    with pytest.raises(ValueError, match="num_modes"):
+        GMFDriveAgent({**config, "anchors_path": str(wrong)})
+
+
+def test_bad_features_and_config_errors_name_the_problem(agent):
+    features, _ = fake_batch(agent, batch=1)
+    agent.eval()
+    with pytest.raises(KeyError, match="lidar_feature"):
+        agent({k: v for k, v in features.items() if k != "lidar_feature"})
+    with pytest.raises(ValueError, match="pillar kind"):
+        agent({**features, "lidar_feature": features["lidar_feature"][:, :1]})
+    with pytest.raises(ValueError, match="backbone.lidar_in_channels"):
+        resolve_config(tiny_config(**{"features.pillars.kind": "8d"}))
+
+
+def test_sensor_config_and_builders(agent):
+    sensors = agent.get_sensor_config()
+    assert sensors.cam_f0 == [3] and sensors.cam_l0 == [3] and sensors.cam_r0 == [3]
+    assert sensors.cam_b0 is False and sensors.lidar_pc == [3]
+    names = [b.get_unique_name() for b in agent.get_feature_builders() + agent.get_target_builders()]
+    assert names == ["gmf_drive_feature", "gmf_drive_target"]
+    assert agent.name() == "gmf_drive"
+
+
+def test_trajectory_sampling_dict_and_mismatch():
+    agent = GMFDriveAgent(tiny_config(), trajectory_sampling={"time_horizon": 4, "interval_length": 0.5})
+    assert agent._trajectory_sampling.num_poses == 8
+    with pytest.raises(ValueError, match="planner.num_poses"):
+        GMFDriveAgent(tiny_config(), trajectory_sampling={"time_horizon": 3, "interval_length": 0.5})
+
+
+def test_compute_trajectory_returns_cpu_float32_trajectory(agent):
+    class FakeBuilder:
+        def __init__(self, features):
+            self.features = features
+
+        def compute_features(self, agent_input):
+            return self.features
+
+    features, _ = fake_batch(agent, batch=1)
+    unbatched = {k: v[0] for k, v in features.items()}
+    clone = copy.deepcopy(agent)
+    clone.get_feature_builders = lambda: [FakeBuilder(unbatched)]
+    trajectory = clone.compute_trajectory(agent_input=None)
+    assert isinstance(trajectory, navsim_api.Trajectory)
+    assert trajectory.poses.dtype == np.float32 and trajectory.poses.shape == (8, 3)

@@ -1,0 +1,391 @@
+"""Tests of navsim_gmf.ops.scan: every backend against the reference loop, gradients, dtypes."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from navsim_gmf.ops import scan as scan_module
+from navsim_gmf.ops.scan import (
+    FLUSH_TINY_FLOAT32,
+    ScanConfig,
+    diagonal_scan,
+    diagonal_scan_ref,
+    get_scan_config,
+    numba_available,
+    resolve_backend,
+    scan_backend,
+    set_scan_backend,
+)
+
+NUMBA = pytest.param(
+    ("numba", None), id="numba", marks=pytest.mark.skipif(not numba_available(), reason="no numba")
+)
+# (backend, chunk size): small chunks drive the torch backend through padding and two or more
+# recursion levels at test-sized L.
+BACKENDS = [
+    pytest.param(("torch", None), id="torch"),
+    pytest.param(("torch", 4), id="torch-chunk4"),
+    pytest.param(("torch", 2), id="torch-chunk2"),
+    NUMBA,
+]
+GATE_NEAR_ONE = 1.0 - 1e-4
+GATE_NEAR_ZERO = 1e-4
+FLOAT64_TOL = 1e-9
+FLOAT32_REL_TOL = 1e-5
+LONG_LENGTH = 65536
+
+
+@pytest.fixture(params=BACKENDS)
+def backend(request):
+    name, chunk = request.param
+    with scan_backend(name, chunk_size=chunk):
+        yield name
+
+
+def _gates(kind: str, shape, dtype=torch.float64, seed: int = 0) -> torch.Tensor:
+    generator = torch.Generator().manual_seed(seed)
+    if kind == "uniform":
+        return torch.rand(shape, generator=generator, dtype=dtype)
+    if kind == "near_one":
+        return torch.full(shape, GATE_NEAR_ONE, dtype=dtype) - 1e-5 * torch.rand(
+            shape, generator=generator, dtype=dtype
+        )
+    if kind == "near_zero":
+        return GATE_NEAR_ZERO * (0.5 + torch.rand(shape, generator=generator, dtype=dtype))
+    if kind == "signed":  # outside (0, 1): allowed, computed as the recurrence says
+        return 2.2 * torch.rand(shape, generator=generator, dtype=dtype) - 1.1
+    raise ValueError(kind)
+
+
+def _inputs(shape, dtype=torch.float64, seed: int = 1) -> torch.Tensor:
+    return torch.randn(shape, generator=torch.Generator().manual_seed(seed), dtype=dtype)
+
+
+def _max_rel_error(result: torch.Tensor, reference: torch.Tensor) -> float:
+    return ((result.double() - reference.double()).abs().max() / reference.double().abs().max()).item()
+
+
+# --------------------------------------------------------------------------------------------
+# Values
+# --------------------------------------------------------------------------------------------
+
+
+def test_hand_made_values(backend):
+    # h0 = 1 (a_0 ignored), h1 = 0.5 * 1 + 2 = 2.5, h2 = 0.25 * 2.5 + 3 = 3.625 (exact in binary).
+    a = torch.tensor([[[9.0], [0.5], [0.25]]])
+    u = torch.tensor([[[1.0], [2.0], [3.0]]])
+    expected = torch.tensor([[[1.0], [2.5], [3.625]]])
+    assert torch.equal(diagonal_scan(a, u), expected)
+    assert torch.equal(diagonal_scan_ref(a, u), expected)
+
+
+def test_zero_gate_resets_state(backend):
+    a = torch.tensor([[[0.5], [0.0], [0.5], [0.5]]], dtype=torch.float64)
+    u = torch.tensor([[[4.0], [1.0], [0.0], [2.0]]], dtype=torch.float64)
+    assert diagonal_scan(a, u).flatten().tolist() == [4.0, 1.0, 0.5, 2.25]
+
+
+_REFERENCE_CACHE = {}
+
+
+def _case_with_reference(gate_kind: str, shape):
+    """(a, u, reference) in float64, the reference loop run once per case for all backends."""
+    key = (gate_kind, tuple(shape))
+    if key not in _REFERENCE_CACHE:
+        a, u = _gates(gate_kind, shape), _inputs(shape)
+        _REFERENCE_CACHE[key] = (a, u, diagonal_scan_ref(a, u))
+    return _REFERENCE_CACHE[key]
+
+
+@pytest.mark.parametrize("gate_kind", ["uniform", "near_one", "near_zero", "signed"])
+# 4097 > 64 ** 2: three recursion levels of the torch backend at its default chunk size.
+@pytest.mark.parametrize("length", [1, 2, 3, 63, 64, 65, 300, 4097])
+def test_float64_matches_reference(backend, gate_kind, length):
+    a, u, reference = _case_with_reference(gate_kind, (3, length, 5))
+    torch.testing.assert_close(diagonal_scan(a, u), reference, rtol=FLOAT64_TOL, atol=FLOAT64_TOL)
+
+
+@pytest.fixture(scope="module", params=["near_one", "near_zero"])
+def long_float32_case(request):
+    """Float32 inputs of length 65536 and the float64 reference on exactly those values."""
+    shape = (1, LONG_LENGTH, 2)
+    a = _gates(request.param, shape, dtype=torch.float32)
+    u = _inputs(shape, dtype=torch.float32)
+    return a, u, diagonal_scan_ref(a.double(), u.double())
+
+
+def test_float32_long_sequence_matches_reference(backend, long_float32_case):
+    a, u, reference = long_float32_case
+    result = diagonal_scan(a, u)
+    assert result.dtype == torch.float32
+    assert _max_rel_error(result, reference) < FLOAT32_REL_TOL
+
+
+def test_float64_long_sequence_matches_reference(backend, long_float32_case):
+    a, u, reference = long_float32_case
+    assert _max_rel_error(diagonal_scan(a.double(), u.double()), reference) < FLOAT64_TOL
+
+
+def test_backends_agree_float32():
+    shape = (4, 700, 70)  # D not a multiple of the numba channel block
+    a, u = _gates("uniform", shape, torch.float32), _inputs(shape, torch.float32)
+    reference = diagonal_scan_ref(a, u)
+    names = ["torch"] + (["numba"] if numba_available() else [])
+    for name in names:
+        with scan_backend(name):
+            torch.testing.assert_close(diagonal_scan(a, u), reference, rtol=1e-5, atol=1e-5)
+
+
+def test_batch_agnostic(backend):
+    # Stacking independent scans along B (directions x batch) gives exactly the separate scans.
+    shape = (2, 129, 3)
+    a1, u1 = _gates("uniform", shape, seed=2), _inputs(shape, seed=3)
+    a2, u2 = _gates("near_one", shape, seed=4), _inputs(shape, seed=5)
+    stacked = diagonal_scan(torch.cat([a1, a2]), torch.cat([u1, u2]))
+    assert torch.equal(stacked, torch.cat([diagonal_scan(a1, u1), diagonal_scan(a2, u2)]))
+
+
+def test_non_contiguous_inputs(backend):
+    a_bdl = _gates("uniform", (2, 6, 90))  # (B, D, L) storage, scanned as (B, L, D)
+    u_strided = _inputs((2, 180, 12))[:, ::2, ::2]
+    a = a_bdl.transpose(1, 2)
+    assert not a.is_contiguous() and not u_strided.is_contiguous()
+    torch.testing.assert_close(
+        diagonal_scan(a, u_strided),
+        diagonal_scan_ref(a.contiguous(), u_strided.contiguous()),
+        rtol=FLOAT64_TOL,
+        atol=FLOAT64_TOL,
+    )
+
+
+def test_inputs_not_modified(backend):
+    a, u = _gates("uniform", (2, 70, 3)), _inputs((2, 70, 3))
+    a_copy, u_copy = a.clone(), u.clone()
+    for length in (1, 70):
+        out = diagonal_scan(a[:, :length], u[:, :length])
+        out.add_(1.0)  # the result owns its storage
+    assert torch.equal(a, a_copy) and torch.equal(u, u_copy)
+
+
+def test_empty_sequence(backend):
+    out = diagonal_scan(torch.rand(2, 0, 3), torch.rand(2, 0, 3))
+    assert out.shape == (2, 0, 3)
+
+
+def test_nan_propagates_and_is_not_flushed(backend):
+    a = torch.full((1, 10, 2), 0.5)
+    u = torch.ones(1, 10, 2)
+    u[0, 4, 0] = float("nan")
+    out = diagonal_scan(a, u)
+    assert torch.isnan(out[0, 4:, 0]).all()
+    assert torch.isfinite(out[0, :4, 0]).all() and torch.isfinite(out[0, :, 1]).all()
+
+
+def test_no_denormals_in_outputs_or_gradients(backend):
+    # h_t = 0.01 ** t passes 1e-38 (smallest float32 normal) at t = 19: the exact recurrence
+    # yields denormals; the kernels flush anything below FLUSH_TINY_FLOAT32 to zero.
+    length = 40
+    a = torch.full((1, length, 3), 0.01, requires_grad=True)
+    u = torch.zeros(1, length, 3)
+    u[0, 0] = 1.0
+    u.requires_grad_(True)
+    reference = diagonal_scan_ref(a.detach(), u.detach())
+    smallest_normal = torch.finfo(torch.float32).tiny
+    assert ((reference != 0) & (reference.abs() < smallest_normal)).any()  # the test bites
+    out = diagonal_scan(a, u)
+    grad_out = torch.zeros_like(out)
+    grad_out[0, -1] = 1.0
+    grad_a, grad_u = torch.autograd.grad(out, (a, u), grad_out)
+    for tensor in (out, grad_a, grad_u):
+        nonzero = tensor[tensor != 0]
+        assert (nonzero.abs() >= FLUSH_TINY_FLOAT32).all()
+    big = reference.abs() >= FLUSH_TINY_FLOAT32
+    torch.testing.assert_close(out[big], reference[big], rtol=1e-6, atol=0.0)
+    assert (out[~big] == 0).all()
+
+
+# --------------------------------------------------------------------------------------------
+# Gradients
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("length", [1, 2, 9])
+def test_gradcheck(backend, length):
+    a = _gates("uniform", (2, length, 3)).requires_grad_(True)
+    u = _inputs((2, length, 3)).requires_grad_(True)
+    assert torch.autograd.gradcheck(diagonal_scan, (a, u))
+
+
+@pytest.mark.parametrize("gate_kind", ["uniform", "near_one", "near_zero", "signed"])
+def test_gradients_match_autograd_through_reference(backend, gate_kind):
+    shape = (3, 1000, 7)
+    a = _gates(gate_kind, shape).requires_grad_(True)
+    u = _inputs(shape).requires_grad_(True)
+    grad_out = _inputs(shape, seed=7)
+    fast = torch.autograd.grad(diagonal_scan(a, u), (a, u), grad_out)
+    slow = torch.autograd.grad(diagonal_scan_ref(a, u), (a, u), grad_out)
+    for got, want in zip(fast, slow):
+        torch.testing.assert_close(got, want, rtol=FLOAT64_TOL, atol=FLOAT64_TOL)
+
+
+def test_gradient_of_sum_uses_expanded_grad(backend):
+    # .sum() hands backward a stride-0 gradient; the kernels must not read it as an array.
+    a = _gates("uniform", (2, 50, 4)).requires_grad_(True)
+    u = _inputs((2, 50, 4)).requires_grad_(True)
+    diagonal_scan(a, u).sum().backward()
+    grad_a_ref, grad_u_ref = torch.autograd.grad(diagonal_scan_ref(a, u).sum(), (a, u))
+    torch.testing.assert_close(a.grad, grad_a_ref, rtol=FLOAT64_TOL, atol=FLOAT64_TOL)
+    torch.testing.assert_close(u.grad, grad_u_ref, rtol=FLOAT64_TOL, atol=FLOAT64_TOL)
+
+
+def test_double_backward_raises(backend):
+    a = _gates("uniform", (1, 5, 2)).requires_grad_(True)
+    u = _inputs((1, 5, 2)).requires_grad_(True)
+    (grad_u,) = torch.autograd.grad(diagonal_scan(a, u).pow(2).sum(), (u,), create_graph=True)
+    with pytest.raises(RuntimeError):
+        grad_u.sum().backward()
+
+
+# --------------------------------------------------------------------------------------------
+# Dtypes and autocast
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_half_inputs_computed_in_float32(backend, dtype):
+    # Gates near 1 over 2000 steps: a half-precision recurrence would drift visibly.
+    shape = (2, 2000, 3)
+    a = _gates("near_one", shape, torch.float32).to(dtype)
+    u = _inputs(shape, torch.float32).to(dtype)
+    out = diagonal_scan(a, u)
+    assert out.dtype == dtype
+    expected = diagonal_scan_ref(a.double(), u.double()).to(dtype)
+    torch.testing.assert_close(out, expected, rtol=torch.finfo(dtype).eps, atol=0.0)
+
+
+def test_bf16_autocast_finite_and_float32_internally(backend):
+    shape = (2, 3000, 8)
+    linear = torch.nn.Linear(8, 8)
+    x = _inputs(shape, torch.float32)
+    gates = _gates("near_one", shape, torch.float32).requires_grad_(True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        u = linear(x)
+        assert u.dtype == torch.bfloat16
+        out = diagonal_scan(gates, u)
+    assert out.dtype == torch.float32  # promoted input dtype (float32 gates, bf16 inputs)
+    assert torch.isfinite(out).all()
+    expected = diagonal_scan_ref(gates.detach().double(), u.detach().double())
+    assert _max_rel_error(out.detach(), expected) < FLOAT32_REL_TOL
+    out.square().mean().backward()
+    assert torch.isfinite(gates.grad).all() and torch.isfinite(linear.weight.grad).all()
+
+
+def test_mixed_float64_promotes(backend):
+    a = _gates("uniform", (1, 30, 2))
+    u = _inputs((1, 30, 2), torch.float32)
+    out = diagonal_scan(a, u)
+    assert out.dtype == torch.float64
+    torch.testing.assert_close(out, diagonal_scan_ref(a, u.double()), rtol=FLOAT64_TOL, atol=FLOAT64_TOL)
+
+
+# --------------------------------------------------------------------------------------------
+# Errors and configuration
+# --------------------------------------------------------------------------------------------
+
+
+def test_wrong_shapes_raise_naming_shapes():
+    with pytest.raises(ValueError, match=r"a \(2, 3, 4\) and u \(2, 3, 5\)"):
+        diagonal_scan(torch.rand(2, 3, 4), torch.rand(2, 3, 5))
+    with pytest.raises(ValueError, match=r"a \(3, 4\) and u \(3, 4\)"):
+        diagonal_scan(torch.rand(3, 4), torch.rand(3, 4))
+    with pytest.raises(ValueError, match=r"\(2, 3, 4\)"):
+        diagonal_scan_ref(torch.rand(2, 3, 4), torch.rand(2, 4, 4))
+
+
+def test_integer_inputs_raise():
+    with pytest.raises(ValueError, match="floating-point"):
+        diagonal_scan(torch.ones(1, 2, 3, dtype=torch.int64), torch.ones(1, 2, 3))
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="backend"):
+        ScanConfig(backend="cuda-magic")
+    with pytest.raises(ValueError, match="chunk_size"):
+        ScanConfig(chunk_size=1)
+    with pytest.raises(ValueError, match="backend"):
+        set_scan_backend("fast")
+
+
+def test_backend_switch_and_restore():
+    before = get_scan_config()
+    with scan_backend("torch", chunk_size=8):
+        assert resolve_backend(torch.device("cpu")) == "torch"
+        assert get_scan_config().chunk_size == 8
+    assert get_scan_config() == before
+    expected_auto = "numba" if numba_available() else "torch"
+    assert resolve_backend(torch.device("cpu"), "auto") == expected_auto
+    assert resolve_backend(torch.device("meta"), "auto") == "torch"
+    with pytest.raises(RuntimeError, match="CPU tensors only"):
+        resolve_backend(torch.device("meta"), "numba")
+
+
+def test_torch_backend_runs_on_meta_device():
+    # Stand-in for CUDA (no GPU here): the torch backend uses only device-generic ops.
+    with scan_backend("torch"):
+        out = scan_module._torch_scan(
+            torch.rand(2, 130, 4, device="meta"), torch.rand(2, 130, 4, device="meta"), 8, 1e-30
+        )
+    assert out.shape == (2, 130, 4) and out.device.type == "meta"
+
+
+# --------------------------------------------------------------------------------------------
+# Triton backend (opt-in), checked under Triton's CPU interpreter in a subprocess
+# --------------------------------------------------------------------------------------------
+
+TRITON_CHECK = r"""
+import torch
+from navsim_gmf.ops.scan import diagonal_scan, diagonal_scan_ref, scan_backend
+torch.manual_seed(0)
+worst = 0.0
+with scan_backend("triton"):
+    for length, width, low, high in [(1, 3, 0.0, 1.0), (130, 20, 0.9999, 1.0), (70, 5, 1e-4, 2e-4), (65, 17, -1.1, 1.1)]:
+        a = (low + (high - low) * torch.rand(2, length, width, dtype=torch.float64)).requires_grad_(True)
+        u = torch.randn(2, length, width, dtype=torch.float64).requires_grad_(True)
+        grad_out = torch.randn(2, length, width, dtype=torch.float64)
+        fast = diagonal_scan(a, u)
+        slow = diagonal_scan_ref(a, u)
+        grads_fast = torch.autograd.grad(fast, (a, u), grad_out)
+        grads_slow = torch.autograd.grad(slow, (a, u), grad_out, materialize_grads=True)
+        for got, want in [(fast, slow), *zip(grads_fast, grads_slow)]:
+            worst = max(worst, (got - want).abs().max().item())
+    a32, u32 = torch.rand(1, 100, 8), torch.randn(1, 100, 8)
+    h32 = diagonal_scan(a32, u32)
+    assert h32.dtype == torch.float32
+    error32 = ((h32.double() - diagonal_scan_ref(a32.double(), u32.double())).abs().max()).item()
+print("WORST", worst, error32)
+"""
+
+
+def test_triton_backend_under_interpreter():
+    pytest.importorskip("triton")
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = dict(os.environ, TRITON_INTERPRET="1")
+    env["PYTHONPATH"] = os.pathsep.join([str(Path(__file__).resolve().parents[1]), env.get("PYTHONPATH", "")])
+    result = subprocess.run(
+        [sys.executable, "-c", TRITON_CHECK], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    worst, error32 = map(float, result.stdout.split("WORST")[1].split())
+    assert worst < FLOAT64_TOL
+    assert error32 < 1e-5
+
+
+def test_triton_backend_refuses_cpu_without_interpreter(monkeypatch):
+    monkeypatch.delenv("TRITON_INTERPRET", raising=False)
+    with pytest.raises(RuntimeError, match="CUDA tensors"):
+        resolve_backend(torch.device("cpu"), "triton")
