@@ -5,17 +5,20 @@ GPT without its pooling: every BEV cell and the 8 x 32 camera tokens are tokens)
 first-stage fusion block with the same channels for both branches, feeds a camera map 4x wider than
 the BEV grid (NAVSIM's 1024 x 256 aspect), and reports:
 
-- forward time (training mode, autograd on: the activations a training step keeps), the median
-  over repeats;
+- forward time (training mode, autograd on), the median over repeats;
+- activations: bytes of the distinct tensors autograd saves for backward during that forward
+  (torch.autograd.graph.saved_tensors_hooks), deterministic and device independent;
 - peak memory of that forward: on CUDA torch.cuda.max_memory_allocated above the pre-forward
   allocation; on CPU the process's peak resident set (Linux VmHWM, reset through
-  /proc/self/clear_refs before each forward) above the pre-forward resident set;
+  /proc/self/clear_refs before each forward) above the pre-forward resident set (coarse: small
+  forwards are served from memory the allocator already holds);
 - the parameter count;
 - the ratio of each cost to the same variant's cost at the smallest grid (a linear-complexity block
   grows ~4x per doubling of the side, global self-attention ~16x).
 
-Measurements whose predicted time (previous grid x the growth of the previous step) exceeds
---max-seconds are skipped and marked, so the whole run stays within a few minutes on 2 CPU cores.
+The full self-attention baseline runs on its own, smaller grids (--sa-full-grids, default 16 32 64):
+at 128 x 128 it has 16.6 k tokens and one CPU forward takes minutes. Measurements whose predicted
+time (the previous grid's time x the expected growth) exceeds --max-seconds are skipped and marked.
 
     PYTHONPATH=. python benchmarks/bench_fusion.py [--channels 64] [--grids 64 128 256] [--threads 1]
 """
@@ -24,12 +27,12 @@ from __future__ import annotations
 
 import argparse
 import gc
-import os
+import math
 import re
 import statistics
 import time
 from dataclasses import dataclass
-from typing import Callable, Dict, List, Optional, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import torch
 
@@ -40,10 +43,14 @@ FULL_SELF_ATTENTION = "sa_full_cells"
 IMAGE_ASPECT = 4  # camera map width / height, as NAVSIM's stitched 1024 x 256 image
 # TransFuser's camera token grid, kept for the full self-attention baseline.
 SA_IMAGE_TOKENS = (8, 32)
+WARMUP_GRID = 8
 KIB = 1024
 MIB = 1024 * 1024
 CLEAR_REFS_RESET_PEAK = "5"  # Linux: writing 5 to clear_refs resets VmHWM
-DEFAULT_REPEATS = {64: 3, 128: 2, 256: 1}
+DEFAULT_REPEATS = {16: 3, 32: 3, 64: 2}  # grids not listed: one repeat
+# Expected cost growth per doubling of the grid side, used to predict (and skip) slow forwards.
+LINEAR_GROWTH = 4.0
+QUADRATIC_GROWTH = 16.0
 # Budget checks: GM-Fusion at 128 may cost at most this multiple of its 64 cost.
 GMF_RATIO_TARGET = 4.5
 GMF_VARIANT = "gmf"
@@ -53,6 +60,10 @@ GMF_VARIANT = "gmf"
 class Measurement:
     seconds: Optional[float]  # None = skipped
     peak_bytes: Optional[int]
+    activation_bytes: Optional[int]
+
+
+SKIPPED = Measurement(None, None, None)
 
 
 def _status_kib(field: str) -> int:
@@ -95,9 +106,18 @@ def measure(
             torch.cuda.synchronize()
         del outputs
 
+    saved: Dict[Tuple[int, int], int] = {}
+
+    def pack(tensor: torch.Tensor) -> torch.Tensor:
+        storage = tensor.untyped_storage()
+        saved[(storage.data_ptr(), storage.nbytes())] = storage.nbytes()
+        return tensor
+
     # Warm-up at a small grid of the same stage (JIT compilation, kernel selection, caches).
-    small = min(grid, 8)
-    stage(image[..., :small, : IMAGE_ASPECT * small].contiguous(), lidar[..., :small, :small].contiguous(), [image[..., :small, : IMAGE_ASPECT * small].contiguous()])
+    small = min(grid, WARMUP_GRID)
+    small_image = image[..., :small, : IMAGE_ASPECT * small].contiguous()
+    if not isinstance(getattr(stage, "module", None), SelfAttentionFusion):  # its tokens are sized by grid
+        stage(small_image, lidar[..., :small, :small].contiguous(), [small_image])
     gc.collect()
     if device.type == "cuda":
         torch.cuda.synchronize()
@@ -116,7 +136,12 @@ def measure(
         start = time.perf_counter()
         forward()
         times.append(time.perf_counter() - start)
-    return Measurement(statistics.median(times), peak)
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor):
+        forward()
+    # Parameters are saved too (e.g. by linear layers) but are not activations.
+    parameter_storages = {(p.untyped_storage().data_ptr(), p.untyped_storage().nbytes()) for p in stage.parameters()}
+    activations = sum(size for key, size in saved.items() if key not in parameter_storages)
+    return Measurement(statistics.median(times), peak, activations)
 
 
 def main() -> None:
@@ -125,7 +150,8 @@ def main() -> None:
     parser.add_argument("--grids", type=int, nargs="+", default=[64, 128, 256])
     parser.add_argument("--variants", nargs="+", default=list(FUSION_VARIANTS) + [FULL_SELF_ATTENTION])
     parser.add_argument("--threads", type=int, default=1, help="intra-op threads (1 is fastest on a shared 2-core CPU)")
-    parser.add_argument("--max-seconds", type=float, default=25.0, help="skip a forward predicted to take longer")
+    parser.add_argument("--sa-full-grids", type=int, nargs="+", default=[16, 32, 64])
+    parser.add_argument("--max-seconds", type=float, default=40.0, help="skip a forward predicted to take longer")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -137,55 +163,76 @@ def main() -> None:
     params: Dict[str, int] = {}
     total_start = time.perf_counter()
     for variant in args.variants:
-        previous: List[float] = []
-        for grid in grids:
-            predicted = None
-            if len(previous) >= 2:
-                predicted = previous[-1] * previous[-1] / previous[-2]
-            elif previous:
-                predicted = previous[-1] * 4.0
-            if predicted is not None and predicted > args.max_seconds:
-                results[variant, grid] = Measurement(None, None)
-                continue
+        full = variant == FULL_SELF_ATTENTION
+        variant_grids = sorted(args.sa_full_grids) if full else grids
+        growth = QUADRATIC_GROWTH if full else LINEAR_GROWTH
+        previous: Optional[Tuple[int, float]] = None
+        for grid in variant_grids:
+            if previous is not None:
+                predicted = previous[1] * growth ** math.log2(grid / previous[0])
+                if predicted > args.max_seconds:
+                    results[variant, grid] = SKIPPED
+                    continue
             torch.manual_seed(0)
             stage = build_stage(variant, args.channels, grid)
             params.setdefault(variant, sum(p.numel() for p in stage.parameters()))
             result = measure(stage, args.channels, grid, DEFAULT_REPEATS.get(grid, 1), device)
             results[variant, grid] = result
-            previous.append(result.seconds)
+            previous = (grid, result.seconds)
             del stage
             gc.collect()
             print(f"  {variant:>14} {grid:>4}: {result.seconds * 1e3:9.1f} ms", flush=True)
 
-    header = f"| variant | params | " + " | ".join(f"{g}x{g} ms (x{grids[0]})" for g in grids)
-    header += " | " + " | ".join(f"{g}x{g} peak MiB (x{grids[0]})" for g in grids) + " |"
+    all_grids = sorted({grid for _, grid in results})
     print()
-    print(header)
-    print("|" + "---|" * (2 + 2 * len(grids)))
+    print(
+        "| variant | params | "
+        + " | ".join(f"{g}² ms" for g in all_grids)
+        + " | "
+        + " | ".join(f"{g}² act. MiB" for g in all_grids)
+        + " | "
+        + " | ".join(f"{g}² peak MiB" for g in all_grids)
+        + " |"
+    )
+    print("|" + "---|" * (2 + 3 * len(all_grids)))
     for variant in args.variants:
-        base = results[variant, grids[0]]
+        mine = [g for g in all_grids if (variant, g) in results]
+        base = results[variant, mine[0]]
         cells = [variant, f"{params[variant] / 1e6:.3f} M"]
-        for grid in grids:
-            m = results[variant, grid]
-            cells.append("skipped" if m.seconds is None else f"{m.seconds * 1e3:.1f} (x{m.seconds / base.seconds:.1f})")
-        for grid in grids:
-            m = results[variant, grid]
-            if m.peak_bytes is None or base.peak_bytes in (None, 0):
-                cells.append("n/a" if m.seconds is not None else "skipped")
-            else:
-                cells.append(f"{m.peak_bytes / MIB:.1f} (x{m.peak_bytes / base.peak_bytes:.1f})")
+        for attribute in ("seconds", "activation_bytes", "peak_bytes"):
+            for grid in all_grids:
+                m = results.get((variant, grid))
+                value = None if m is None else getattr(m, attribute)
+                reference = getattr(base, attribute)
+                if m is None:
+                    cells.append("")
+                elif m.seconds is None:
+                    cells.append("skipped")
+                elif value is None:
+                    cells.append("n/a")
+                else:
+                    shown = value * 1e3 if attribute == "seconds" else value / MIB
+                    ratio = f" (x{value / reference:.1f})" if reference and grid != mine[0] else ""
+                    cells.append(f"{shown:.1f}{ratio}")
         print("| " + " | ".join(cells) + " |")
 
-    if len(grids) >= 2 and (GMF_VARIANT, grids[1]) in results:
-        small, large = results[GMF_VARIANT, grids[0]], results[GMF_VARIANT, grids[1]]
-        if small.seconds and large.seconds:
-            ratio = large.seconds / small.seconds
+    def growth_of(variant: str, small: int, large: int) -> Optional[float]:
+        a, b = results.get((variant, small)), results.get((variant, large))
+        if a is None or b is None or a.seconds is None or b.seconds is None:
+            return None
+        return b.seconds / a.seconds
+
+    print()
+    for small, large in zip(grids, grids[1:]):
+        ratio = growth_of(GMF_VARIANT, small, large)
+        if ratio is not None:
             verdict = "meets" if ratio <= GMF_RATIO_TARGET else "MISSES"
-            print(f"\nGM-Fusion time {grids[1]}/{grids[0]}: x{ratio:.2f} ({verdict} the x{GMF_RATIO_TARGET} target)")
-        if (FULL_SELF_ATTENTION, grids[1]) in results:
-            a, b = results[FULL_SELF_ATTENTION, grids[0]], results[FULL_SELF_ATTENTION, grids[1]]
-            if a.seconds and b.seconds:
-                print(f"full self-attention time {grids[1]}/{grids[0]}: x{b.seconds / a.seconds:.2f}")
+            print(f"GM-Fusion time {large}²/{small}²: x{ratio:.2f} ({verdict} the x{GMF_RATIO_TARGET} target)")
+    sa_grids = sorted(args.sa_full_grids)
+    for small, large in zip(sa_grids, sa_grids[1:]):
+        ratio = growth_of(FULL_SELF_ATTENTION, small, large)
+        if ratio is not None:
+            print(f"full self-attention time {large}²/{small}²: x{ratio:.2f}")
     print(f"total {time.perf_counter() - total_start:.0f} s")
 
 

@@ -210,3 +210,10 @@ def test_hca_bevssm_is_gmf_without_channel_attention():
     with torch.no_grad():
         for out_a, out_b in zip(a(image, lidar, pyramid), b(image, lidar, pyramid)):
             torch.testing.assert_close(out_a, out_b, rtol=0, atol=0)
+
+
+def test_sa_with_camera_only_conv_and_unused_camera_output_raises():
+    config = FusionConfig(variant="sa", self_attention=SelfAttentionFusionConfig(embed_dim=16))
+    with pytest.raises(ValueError, match="embed_dim"):
+        build_fusion_stage(config, 32, 32, 0, image_output_used=False)
+    build_fusion_stage(config, 32, 32, 0, image_output_used=True)

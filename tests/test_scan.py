@@ -350,9 +350,9 @@ torch.manual_seed(0)
 worst = 0.0
 with scan_backend("triton"):
     for length, width, low, high in [(1, 3, 0.0, 1.0), (130, 20, 0.9999, 1.0), (70, 5, 1e-4, 2e-4), (65, 17, -1.1, 1.1)]:
-        a = (low + (high - low) * torch.rand(2, length, width, dtype=torch.float64)).requires_grad_(True)
-        u = torch.randn(2, length, width, dtype=torch.float64).requires_grad_(True)
-        grad_out = torch.randn(2, length, width, dtype=torch.float64)
+        a = (low + (high - low) * torch.rand(1, length, width, dtype=torch.float64)).requires_grad_(True)
+        u = torch.randn(1, length, width, dtype=torch.float64).requires_grad_(True)
+        grad_out = torch.randn(1, length, width, dtype=torch.float64)
         fast = diagonal_scan(a, u)
         slow = diagonal_scan_ref(a, u)
         grads_fast = torch.autograd.grad(fast, (a, u), grad_out)

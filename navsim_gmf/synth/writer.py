@@ -19,14 +19,16 @@ from typing import Dict, List, Tuple
 
 import cv2
 import numpy as np
+from shapely.geometry import LineString
 from shapely.geometry import box as shapely_box
+from shapely.ops import substring
 from shapely.strtree import STRtree
 
 from navsim_gmf.synth.cameras import (
     CAMERA_NAMES, CameraConfig, GroundScene, build_camera_rig, class_color, encode_jpeg, render_camera,
 )
 from navsim_gmf.synth.lidar import LidarConfig, encode_pcd, scan
-from navsim_gmf.synth.roadmap import MAP_LOCATION_ORIGINS, RoadMap
+from navsim_gmf.synth.roadmap import BOUNDARY_TYPE_DASHED, MAP_LOCATION_ORIGINS, RoadMap
 from navsim_gmf.synth.world import LogSimulation
 
 FRAME_KEYS = ("token", "timestamp", "log_name", "scene_token", "map_location", "roadblock_ids",
@@ -39,7 +41,9 @@ LOG_START_US = 1_630_000_000_000_000  # an epoch in 2021, like nuPlan's logs
 LOG_SPACING_US = 3_600_000_000  # logs one hour apart
 PAINT_HALF_WIDTH_M = 0.1  # lane markings are 0.2 m wide
 SURFACE_RASTER_RES_M = 0.1  # LiDAR surface lookup resolution: half a lane-marking width
-MARKING_SIMPLIFY_M = 0.05  # polyline simplification before drawing (speed, invisible at this size)
+MARKING_SIMPLIFY_M = 0.05
+DASH_LENGTH_M = 3.0  # lane-divider dash (10 ft) ...
+DASH_PERIOD_M = 12.0  # ... every 40 ft, as on US roads  # polyline simplification before drawing (speed, invisible at this size)
 LIDAR_REFLECTIVITY = {"vehicle": "intensity_vehicle", "pedestrian": "intensity_pedestrian",
                       "traffic_cone": "intensity_static", "barrier": "intensity_static"}
 
@@ -119,8 +123,14 @@ class _MapIndex:
         lane_boundaries = set()
         for lane in road_map.lanes.values():
             lane_boundaries.update((lane.left_boundary_fid, lane.right_boundary_fid))
-        self.markings = [(road_map.boundaries[f][0].simplify(MARKING_SIMPLIFY_M), road_map.boundaries[f][1])
-                         for f in sorted(lane_boundaries)]
+        self.markings: List[Tuple[LineString, int]] = []
+        for fid in sorted(lane_boundaries):
+            line, kind = road_map.boundaries[fid]
+            if kind == BOUNDARY_TYPE_DASHED:
+                starts = np.arange(0.0, line.length - DASH_LENGTH_M, DASH_PERIOD_M)
+                self.markings += [(substring(line, a, a + DASH_LENGTH_M), kind) for a in starts]
+            else:
+                self.markings.append((line.simplify(MARKING_SIMPLIFY_M), kind))
         self.surface = SurfaceRaster(self.walkways, self.markings)
         self.trees = {name: STRtree(geoms) for name, geoms in (
             ("walkways", self.walkways), ("roads", self.roads), ("crosswalks", self.crosswalks),

@@ -83,6 +83,7 @@ config:
     lidar_in_channels: 14
     pretrained: true
     pretrained_path: null
+    stage_channels: null
     fusion:
       variant: gmf
       use_hca: null

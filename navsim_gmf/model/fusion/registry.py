@@ -181,13 +181,35 @@ def _gm_fusion_skeleton(
 
 
 @register_fusion_variant("sa")
-def _build_sa(config, image_channels, lidar_channels, stage_index, pyramid, image_output_used):
+def _build_sa(
+    config: FusionConfig,
+    image_channels: int,
+    lidar_channels: int,
+    stage_index: int,
+    pyramid: Tuple[int, ...],
+    image_output_used: bool,
+) -> FusionStage:
     module = SelfAttentionFusion(config.self_attention, image_channels, lidar_channels)
+    # TransFuser's camera-side output conv is an identity when the token width is the camera width
+    # (the default); otherwise it only feeds the camera output and would get no gradient.
+    if not image_output_used and any(True for _ in module.image_out.parameters()):
+        raise ValueError(
+            "self_attention.embed_dim differs from the camera width, so the last stage's camera "
+            "output conv would get no gradient: leave embed_dim unset or use the image feature "
+            "(backbone use_image_feature=True)"
+        )
     return SelfAttentionStage(image_channels, lidar_channels, module)
 
 
 @register_fusion_variant("ca")
-def _build_ca(config, image_channels, lidar_channels, stage_index, pyramid, image_output_used):
+def _build_ca(
+    config: FusionConfig,
+    image_channels: int,
+    lidar_channels: int,
+    stage_index: int,
+    pyramid: Tuple[int, ...],
+    image_output_used: bool,
+) -> FusionStage:
     return _gm_fusion_skeleton(
         config, image_channels, lidar_channels, pyramid, image_output_used,
         channel_attention=False, ssm_block=None, hca=False,
@@ -195,7 +217,14 @@ def _build_ca(config, image_channels, lidar_channels, stage_index, pyramid, imag
 
 
 @register_fusion_variant("c_effimamba")
-def _build_c_effimamba(config, image_channels, lidar_channels, stage_index, pyramid, image_output_used):
+def _build_c_effimamba(
+    config: FusionConfig,
+    image_channels: int,
+    lidar_channels: int,
+    stage_index: int,
+    pyramid: Tuple[int, ...],
+    image_output_used: bool,
+) -> FusionStage:
     return CrossMambaFusionStage(
         image_channels,
         lidar_channels,
@@ -205,7 +234,14 @@ def _build_c_effimamba(config, image_channels, lidar_channels, stage_index, pyra
 
 
 @register_fusion_variant("ca_effimamba")
-def _build_ca_effimamba(config, image_channels, lidar_channels, stage_index, pyramid, image_output_used):
+def _build_ca_effimamba(
+    config: FusionConfig,
+    image_channels: int,
+    lidar_channels: int,
+    stage_index: int,
+    pyramid: Tuple[int, ...],
+    image_output_used: bool,
+) -> FusionStage:
     return _gm_fusion_skeleton(
         config, image_channels, lidar_channels, pyramid, image_output_used,
         channel_attention=False,
@@ -215,7 +251,14 @@ def _build_ca_effimamba(config, image_channels, lidar_channels, stage_index, pyr
 
 
 @register_fusion_variant("hca_effimamba")
-def _build_hca_effimamba(config, image_channels, lidar_channels, stage_index, pyramid, image_output_used):
+def _build_hca_effimamba(
+    config: FusionConfig,
+    image_channels: int,
+    lidar_channels: int,
+    stage_index: int,
+    pyramid: Tuple[int, ...],
+    image_output_used: bool,
+) -> FusionStage:
     return _gm_fusion_skeleton(
         config, image_channels, lidar_channels, pyramid, image_output_used,
         channel_attention=False,
@@ -225,7 +268,14 @@ def _build_hca_effimamba(config, image_channels, lidar_channels, stage_index, py
 
 
 @register_fusion_variant("hca_bevssm")
-def _build_hca_bevssm(config, image_channels, lidar_channels, stage_index, pyramid, image_output_used):
+def _build_hca_bevssm(
+    config: FusionConfig,
+    image_channels: int,
+    lidar_channels: int,
+    stage_index: int,
+    pyramid: Tuple[int, ...],
+    image_output_used: bool,
+) -> FusionStage:
     return _gm_fusion_skeleton(
         config, image_channels, lidar_channels, pyramid, image_output_used,
         channel_attention=False,
@@ -235,7 +285,14 @@ def _build_hca_bevssm(config, image_channels, lidar_channels, stage_index, pyram
 
 
 @register_fusion_variant("gmf")
-def _build_gmf(config, image_channels, lidar_channels, stage_index, pyramid, image_output_used):
+def _build_gmf(
+    config: FusionConfig,
+    image_channels: int,
+    lidar_channels: int,
+    stage_index: int,
+    pyramid: Tuple[int, ...],
+    image_output_used: bool,
+) -> FusionStage:
     use_hca, use_channel_attention, use_bev_ssm = config.gmf_components()
     return _gm_fusion_skeleton(
         config, image_channels, lidar_channels, pyramid, image_output_used,

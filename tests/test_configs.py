@@ -1,0 +1,99 @@
+"""Hydra configs: generated yaml in sync, every ablation row resolves, the search-path plugin works."""
+
+from __future__ import annotations
+
+import pytest
+from hydra import compose, initialize_config_dir, initialize_config_module
+from hydra.core.global_hydra import GlobalHydra
+from hydra.core.plugins import Plugins
+from hydra.plugins.search_path_plugin import SearchPathPlugin
+from hydra.utils import instantiate
+from omegaconf import OmegaConf
+
+from navsim_gmf.ablations import ABLATION_ROWS, CONFIG_DIR, ablation_config, rendered_files
+from navsim_gmf.config import resolve_config
+from navsim_gmf.features.pillars import PillarConfig
+from navsim_gmf.model.fusion.registry import PAPER_ABLATIONS, PAPER_SYSTEM_ROWS
+
+
+def test_shipped_yaml_matches_the_dataclasses():
+    expected = rendered_files()
+    shipped = {path.name: path.read_text() for path in CONFIG_DIR.glob("*.yaml")}
+    stale = sorted(name for name in expected if shipped.get(name) != expected[name])
+    extra = sorted(set(shipped) - set(expected))
+    assert not stale and not extra, (
+        f"stale {stale} / unknown {extra}: run `python -m navsim_gmf.ablations` to regenerate"
+    )
+
+
+def test_every_paper_row_has_a_config():
+    assert set(ABLATION_ROWS) == set(PAPER_ABLATIONS) | set(PAPER_SYSTEM_ROWS)
+
+
+@pytest.mark.parametrize("row", sorted(ABLATION_ROWS))
+def test_ablation_rows_resolve_consistently(row):
+    config = ablation_config(row)
+    kind = config.features.pillars.kind
+    assert config.backbone.lidar_in_channels == PillarConfig(kind=kind).num_channels
+    fusion = ABLATION_ROWS[row]["backbone"]["fusion"]
+    assert config.backbone.fusion.variant == fusion["variant"]
+
+
+def test_system_rows_follow_table_1():
+    assert ablation_config("system_baseline").features.pillars.kind == "histogram"
+    assert ablation_config("system_8d_pillar").backbone.fusion.variant == "sa"
+    assert ablation_config("system_14d_pillar_gmf").features.pillars.kind == "14d"
+
+
+@pytest.fixture()
+def hydra_agent_group():
+    GlobalHydra.instance().clear()
+    with initialize_config_module(config_module="navsim_gmf.configs", version_base=None):
+        yield
+    GlobalHydra.instance().clear()
+
+
+def test_hydra_composes_and_overrides_without_plus(hydra_agent_group):
+    cfg = compose(
+        config_name=None,
+        overrides=[
+            "+agent=gmf_drive_system_8d_pillar",
+            "agent.config.optimizer.lr=3e-4",
+            "agent.config.backbone.fusion.variant=ca",
+        ],
+    )
+    config = resolve_config(cfg.agent.config)
+    assert config.features.pillars.kind == "8d"  # from the row
+    assert config.optimizer.lr == pytest.approx(3e-4)  # command line, no "+" needed
+    assert config.backbone.fusion.variant == "ca"
+    assert cfg.agent._target_ == "navsim_gmf.agent.GMFDriveAgent"
+
+
+def test_hydra_instantiates_the_agent(hydra_agent_group):
+    cfg = compose(config_name=None, overrides=["+agent=gmf_drive", "agent.config.backbone.pretrained=false"])
+    agent = instantiate(cfg.agent)
+    assert agent.name() == "gmf_drive"
+    assert agent._trajectory_sampling.num_poses == 8
+    assert agent.config.backbone.fusion.variant == "gmf"
+
+
+def test_typo_in_override_is_an_error_naming_the_key(hydra_agent_group):
+    cfg = compose(config_name=None, overrides=["+agent=gmf_drive", "+agent.config.optimizer.lrr=1"])
+    with pytest.raises(Exception, match="lrr"):
+        resolve_config(OmegaConf.to_container(cfg.agent.config))
+
+
+def test_search_path_plugin_makes_agent_group_resolvable(tmp_path):
+    # An app that knows nothing of navsim-gmf, like NAVSIM's run_training.py: its defaults name
+    # `agent: gmf_drive` and only the installed SearchPathPlugin can make that resolve.
+    discovered = [cls.__name__ for cls in Plugins.instance().discover(SearchPathPlugin)]
+    assert "NavsimGMFSearchPathPlugin" in discovered
+    (tmp_path / "app.yaml").write_text("defaults:\n  - agent: gmf_drive\n  - _self_\n")
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(config_dir=str(tmp_path), version_base=None):
+            cfg = compose(config_name="app", overrides=["agent=gmf_drive_fusion_style_sa"])
+    finally:
+        GlobalHydra.instance().clear()
+    assert cfg.agent.config.backbone.fusion.variant == "sa"
+    assert cfg.agent._target_ == "navsim_gmf.agent.GMFDriveAgent"
