@@ -7,7 +7,8 @@ Prints, per size typical of the model (B = scan directions x batch):
                     to the backend's forward on that same shorter tensor
 
 Usage: PYTHONPATH=. python benchmarks/bench_scan.py [--repeats N] [--backends numba,torch]
-                                                    [--threads N]
+                                                    [--threads N] [--clock wall|cpu]
+On a shared machine, ``--threads 1 --clock cpu`` gives the most stable ratios.
 Runs in well under a minute on 2 cores. Times are the minimum over repeats (the machine is shared;
 the minimum is the least noisy estimate of the cost itself).
 """
@@ -31,14 +32,20 @@ DEFAULT_REPEATS = 10
 GATE_LOW, GATE_HIGH = 0.5, 1.0
 
 
+# Clock used by best_time: wall time by default; "cpu" (process CPU time, page faults included)
+# with --threads 1 is immune to the waits of a shared, oversubscribed machine.
+CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
+_clock = CLOCKS["wall"]
+
+
 def best_time(fn: Callable[[], object], repeats: int) -> float:
-    """Minimum wall time of ``fn`` over ``repeats`` runs after one warm-up, in seconds."""
+    """Minimum time of ``fn`` over ``repeats`` runs after one warm-up, in seconds."""
     fn()
     best = float("inf")
     for _ in range(repeats):
-        start = time.perf_counter()
+        start = _clock()
         fn()
-        best = min(best, time.perf_counter() - start)
+        best = min(best, _clock() - start)
     return best
 
 
@@ -83,7 +90,10 @@ def main() -> None:
     # slower than numba, so it is only timed when asked for, to keep the default run short.
     parser.add_argument("--backends", default="numba" if numba_available() else "torch")
     parser.add_argument("--threads", type=int, default=0, help="torch and numba threads (0: leave)")
+    parser.add_argument("--clock", choices=sorted(CLOCKS), default="wall")
     args = parser.parse_args()
+    global _clock
+    _clock = CLOCKS[args.clock]
     backends = args.backends.split(",")
     if args.threads > 0:
         torch.set_num_threads(args.threads)
@@ -101,7 +111,7 @@ def main() -> None:
         threads += f", numba threads {numba.get_num_threads()}"
         if "numba" in backends:
             threads += f" ({numba.threading_layer()} layer)"
-    print(f"diagonal_scan benchmark, float32, CPU; {threads}; min of {args.repeats} runs")
+    print(f"diagonal_scan benchmark, float32, CPU; {threads}; min {args.clock} time of {args.repeats} runs")
     for size in SIZES:
         bench_size(size, backends, args.repeats)
 

@@ -19,7 +19,6 @@ from typing import Any, Dict, Mapping, Optional
 from omegaconf import OmegaConf
 
 from navsim_gmf.config import GMFDriveConfig, resolve_config
-from navsim_gmf.features.pillars import PillarConfig
 from navsim_gmf.model.fusion.registry import PAPER_ABLATIONS, PAPER_SYSTEM_ROWS
 
 BASE_CONFIG_NAME = "gmf_drive"
@@ -51,8 +50,8 @@ checkpoint_path: null
 
 
 def _pillar_overrides(kind: str) -> Dict[str, Any]:
-    channels = PillarConfig(kind=kind).num_channels
-    return {"features": {"pillars": {"kind": kind}}, "backbone": {"lidar_in_channels": channels}}
+    # backbone.lidar_in_channels follows from the kind (GMFDriveConfig derives it).
+    return {"features": {"pillars": {"kind": kind}}}
 
 
 def _merge(a: Mapping[str, Any], b: Mapping[str, Any]) -> Dict[str, Any]:

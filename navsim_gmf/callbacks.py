@@ -2,11 +2,14 @@
 
 NAVSIM's ``AgentLightningModule`` logs only the scalar returned by ``compute_loss``; the agent keeps
 the loss components of its last call, and :class:`LossComponentsLogger` logs them beside it.
+:class:`VisualizationCallback` draws one validation sample (camera with projected trajectories,
+pillars, BEV map, anchors, modes, plan, ground truth) at the end of every validation epoch.
 """
 
 from __future__ import annotations
 
-from typing import Any, Dict, Mapping
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional, Union
 
 import pytorch_lightning as pl
 import torch
@@ -45,3 +48,108 @@ def _batch_size(batch: Any) -> int:
         if isinstance(value, torch.Tensor):
             return int(value.shape[0])
     return 1
+
+
+VISUALIZATION_FOLDER = "visualizations"
+FILENAME_FORMAT = "val_epoch{epoch:03d}_sample{index}.png"
+
+
+class VisualizationCallback(pl.Callback):
+    """Draws validation samples through :func:`navsim_gmf.viz.save_sample_figure` after each validation epoch.
+
+    The first ``num_samples`` samples of the first validation batch are kept (detached, on the CPU) and
+    drawn with the module's current weights: ``<dir>/val_epoch<E>_sample<i>.png``, where ``dir`` is
+    ``out_dir`` or ``<trainer.log_dir or default_root_dir>/visualizations``. No camera calibration
+    travels in a batch, so the camera panel shows the image without the projection.
+
+    :param out_dir: folder of the PNGs (default: beside the logger's files).
+    :param num_samples: samples drawn per epoch.
+    :param every_n_epochs: draw only when ``current_epoch % every_n_epochs == 0``.
+    :param skip_sanity_check: do not draw during Lightning's validation sanity check.
+    """
+
+    def __init__(self, out_dir: Optional[Union[str, Path]] = None, num_samples: int = 1, every_n_epochs: int = 1,
+                 skip_sanity_check: bool = True) -> None:
+        super().__init__()
+        if num_samples < 1:
+            raise ValueError(f"num_samples must be >= 1, got {num_samples}")
+        if every_n_epochs < 1:
+            raise ValueError(f"every_n_epochs must be >= 1, got {every_n_epochs}")
+        self.out_dir = None if out_dir is None else Path(out_dir)
+        self.num_samples = int(num_samples)
+        self.every_n_epochs = int(every_n_epochs)
+        self.skip_sanity_check = skip_sanity_check
+        self._batch: Optional[Any] = None
+        self.written: List[Path] = []
+
+    def folder(self, trainer: Any) -> Path:
+        """Where the PNGs go."""
+        if self.out_dir is not None:
+            return self.out_dir
+        root = getattr(trainer, "log_dir", None) or getattr(trainer, "default_root_dir", None) or "."
+        return Path(root) / VISUALIZATION_FOLDER
+
+    def on_validation_epoch_start(self, trainer, pl_module) -> None:  # noqa: D102
+        self._batch = None
+
+    def on_validation_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:  # noqa: D102
+        if self._batch is None:
+            self._batch = _detached_head(batch, self.num_samples)
+
+    def on_validation_epoch_end(self, trainer, pl_module) -> None:  # noqa: D102
+        batch, self._batch = self._batch, None
+        if batch is None or not getattr(trainer, "is_global_zero", True):
+            return
+        if self.skip_sanity_check and getattr(trainer, "sanity_checking", False):
+            return
+        epoch = int(getattr(trainer, "current_epoch", 0))
+        if epoch % self.every_n_epochs:
+            return
+        self.written.extend(self.draw(pl_module, batch, self.folder(trainer), epoch))
+
+    def draw(self, pl_module: Any, batch: Any, folder: Path, epoch: int) -> List[Path]:
+        """Predict on ``batch`` (features, targets) and write one PNG per sample."""
+        from navsim_gmf import viz
+
+        features, targets = (batch[0], batch[1]) if isinstance(batch, (tuple, list)) else (batch, {})
+        agent = getattr(pl_module, "agent", pl_module)
+        was_training = agent.training
+        agent.eval()
+        try:
+            with torch.no_grad():
+                device = _module_device(agent)
+                predictions = agent.forward({key: value.to(device) for key, value in features.items()})
+        finally:
+            agent.train(was_training)
+        camera_config = getattr(getattr(getattr(agent, "config", None), "features", None), "camera", None)
+        paths = []
+        for index in range(_batch_size(batch)):
+            modes = predictions.get("mode_trajectories")
+            logits = predictions.get("mode_logits")
+            anchors = predictions.get("mode_anchors")
+            paths.append(viz.save_sample_figure(
+                folder / FILENAME_FORMAT.format(epoch=epoch, index=index), features["camera_feature"][index],
+                features.get("lidar_feature", [None] * (index + 1))[index],
+                targets.get("bev_semantic_map", [None] * (index + 1))[index],
+                predictions["trajectory"][index], targets.get("trajectory", [None] * (index + 1))[index],
+                None if modes is None else modes[index, -1], None if logits is None else logits[index, -1],
+                None if anchors is None else anchors[index], cameras=None, camera_config=camera_config,
+                title=f"validation epoch {epoch}, sample {index}"))
+        return paths
+
+
+def _module_device(module: Any) -> torch.device:
+    for parameter in module.parameters():
+        return parameter.device
+    return torch.device("cpu")
+
+
+def _detached_head(batch: Any, count: int) -> Any:
+    # Keep only what is drawn, off the accelerator, so holding it costs no device memory.
+    if isinstance(batch, torch.Tensor):
+        return batch[:count].detach().cpu()
+    if isinstance(batch, Mapping):
+        return {key: _detached_head(value, count) for key, value in batch.items()}
+    if isinstance(batch, (tuple, list)):
+        return type(batch)(_detached_head(value, count) for value in batch)
+    return batch

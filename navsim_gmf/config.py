@@ -67,6 +67,9 @@ class GMFDriveConfig:
                 problems.append(f"{a_name}={a} but {b_name}={b}")
 
         pillars = self.features.pillars
+        if self.backbone.lidar_in_channels is None:
+            # Derived, not duplicated: the LiDAR branch reads what the pillar builder writes.
+            self.backbone.lidar_in_channels = pillars.num_channels
         agree("backbone.lidar_in_channels", self.backbone.lidar_in_channels,
               f"features.pillars.num_channels (kind {pillars.kind!r})", pillars.num_channels)
         agree("neck.bev_channels", self.neck.bev_channels, "the LiDAR branch's last stage", RESNET34_LAST_STAGE_CHANNELS)
@@ -102,11 +105,3 @@ def resolve_config(config: Union[None, GMFDriveConfig, Mapping[str, Any], DictCo
     schema = OmegaConf.structured(GMFDriveConfig)
     merged = OmegaConf.merge(schema, OmegaConf.create(config) if not isinstance(config, DictConfig) else config)
     return OmegaConf.to_object(merged)
-
-
-def with_pillar_kind(config: GMFDriveConfig, kind: str) -> GMFDriveConfig:
-    """A copy with another LiDAR input kind, and the LiDAR branch's input channels to match."""
-    pillars = dataclasses.replace(config.features.pillars, kind=kind)
-    features = dataclasses.replace(config.features, pillars=pillars)
-    backbone = dataclasses.replace(config.backbone, lidar_in_channels=pillars.num_channels)
-    return dataclasses.replace(config, features=features, backbone=backbone)

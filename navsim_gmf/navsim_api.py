@@ -17,6 +17,7 @@ import importlib.util
 import inspect
 import logging
 import math
+import os
 from abc import ABC, abstractmethod
 from dataclasses import asdict, dataclass
 from enum import IntEnum
@@ -39,6 +40,11 @@ DEFAULT_INTERVAL_LENGTH_S = 0.5
 # nuplan's tolerance when checking num_poses * interval_length == time_horizon.
 SAMPLING_TOLERANCE = 1e-10
 POSE_DIMENSIONS = 3
+# Where NAVSIM keeps its shared Hydra groups, and the group naming a data split.
+NAVSIM_COMMON_CONFIG_MODULE = "navsim.planning.script.config.common"
+TRAIN_TEST_SPLIT_GROUP = "train_test_split"
+OPENSCENE_DATA_ROOT_ENV = "OPENSCENE_DATA_ROOT"
+NAVSIM_LOGS_FOLDER = "navsim_logs"
 
 logger = logging.getLogger(__name__)
 
@@ -389,6 +395,73 @@ def build_sensor_config(cameras: Sequence[str], lidar: bool, history_index: int)
     return SensorConfig(**fields)
 
 
+def _require_navsim(what: str) -> None:
+    if not NAVSIM_AVAILABLE:
+        raise RuntimeError(f"{what} needs NAVSIM and nuplan-devkit ({NAVSIM_IMPORT_ERROR}); see docs/navsim_install.md")
+
+
+def split_config(split: str) -> Any:
+    """NAVSIM's ``train_test_split=<split>`` Hydra config (``data_split``, ``scene_filter``).
+
+    :raises RuntimeError: without NAVSIM. :raises ValueError: for a split NAVSIM does not define.
+    """
+    _require_navsim("split_config")
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.errors import MissingConfigException
+
+    overrides = [f"+{TRAIN_TEST_SPLIT_GROUP}={split}"]
+    try:
+        if GlobalHydra.instance().is_initialized():
+            # Inside a running Hydra app (NAVSIM's scripts): reuse its search path, which has
+            # NAVSIM's common configs; initialising a second time would raise.
+            config = compose(overrides=overrides)
+        else:
+            with initialize_config_module(config_module=NAVSIM_COMMON_CONFIG_MODULE, version_base=None):
+                config = compose(overrides=overrides)
+    except MissingConfigException as error:
+        raise ValueError(f"NAVSIM has no train_test_split {split!r}: {error}") from error
+    return config[TRAIN_TEST_SPLIT_GROUP]
+
+
+def split_scene_filter(split: str) -> Any:
+    """NAVSIM's ``SceneFilter`` of a train_test_split (log names, tokens, history/future frames)."""
+    from hydra.utils import instantiate
+
+    return instantiate(split_config(split).scene_filter)
+
+
+def split_tokens(split: str, data_path: Optional[Union[str, "os.PathLike[str]"]] = None) -> List[str]:
+    """Tokens of the scenes NAVSIM evaluates for ``split`` (e.g. navtest), in NAVSIM's order.
+
+    The split's scene filter is applied to the logs in ``data_path`` exactly as NAVSIM's
+    ``SceneLoader`` does, so the result is the token set a submission for that split must cover.
+
+    :param data_path: ``navsim_logs/<data_split>`` folder; default
+        ``$OPENSCENE_DATA_ROOT/navsim_logs/<data_split>``.
+    :raises RuntimeError: without NAVSIM. :raises ValueError: when no log folder is found.
+    """
+    from pathlib import Path
+
+    config = split_config(split)
+    if data_path is None:
+        root = os.environ.get(OPENSCENE_DATA_ROOT_ENV)
+        if not root:
+            raise ValueError(f"split_tokens: give data_path or set {OPENSCENE_DATA_ROOT_ENV}")
+        data_path = Path(root) / NAVSIM_LOGS_FOLDER / str(config.data_split)
+    data_path = Path(data_path)
+    if not data_path.is_dir():
+        raise ValueError(f"split_tokens: log folder {data_path} does not exist")
+    from hydra.utils import instantiate
+    from navsim.common.dataloader import filter_scenes
+
+    scenes = filter_scenes(data_path, instantiate(config.scene_filter))
+    # v2 returns (scenes, final_frame_tokens); v1.1 the scenes dict alone.
+    if isinstance(scenes, tuple):
+        scenes = scenes[0]
+    return list(scenes.keys())
+
+
 __all__ = [
     "NAVSIM_AVAILABLE",
     "NAVSIM_VERSION",
@@ -408,4 +481,7 @@ __all__ = [
     "make_trajectory",
     "abstract_agent_init_kwargs",
     "build_sensor_config",
+    "split_config",
+    "split_scene_filter",
+    "split_tokens",
 ]

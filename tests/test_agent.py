@@ -84,7 +84,7 @@ def test_every_variant_trains_with_gradients_everywhere(variant):
 
 @pytest.mark.parametrize("kind,channels", [("8d", 8), ("histogram", 1)])
 def test_pillar_kinds_change_lidar_channels(kind, channels):
-    agent = GMFDriveAgent(tiny_config(**{"features.pillars.kind": kind, "backbone.lidar_in_channels": channels}))
+    agent = GMFDriveAgent(tiny_config(**{"features.pillars.kind": kind}))
     features, _ = fake_batch(agent)
     assert features["lidar_feature"].shape[1] == channels
     agent.eval()
@@ -177,7 +177,7 @@ def test_bad_features_and_config_errors_name_the_problem(agent):
     with pytest.raises(ValueError, match="pillar kind"):
         agent({**features, "lidar_feature": features["lidar_feature"][:, :1]})
     with pytest.raises(ValueError, match="backbone.lidar_in_channels"):
-        resolve_config(tiny_config(**{"features.pillars.kind": "8d"}))
+        resolve_config(tiny_config(**{"features.pillars.kind": "8d", "backbone.lidar_in_channels": 14}))
 
 
 def test_sensor_config_and_builders(agent):

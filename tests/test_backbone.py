@@ -91,7 +91,7 @@ def test_end_to_end_shapes_batch_one_cpu_inference(variant):
 
 
 def test_default_config_is_resnet34_with_gmf_and_shapes_follow_the_input():
-    config = BackboneConfig(pretrained=False)
+    config = BackboneConfig(pretrained=False, lidar_in_channels=14)
     assert (config.image_architecture, config.lidar_architecture, config.fusion.variant) == (
         "resnet34",
         "resnet34",

@@ -214,3 +214,28 @@ def test_abstract_agent_init_kwargs_construct_navsim_agents():
     agent = Minimal()
     assert agent.requires_scene is False
     assert agent.get_sensor_config().get_sensors_at_iteration(3) == ["cam_f0", "lidar_pc"]
+
+
+def test_split_helpers_need_navsim():
+    if api.NAVSIM_AVAILABLE:
+        pytest.skip("NAVSIM is installed")
+    with pytest.raises(RuntimeError, match="NAVSIM"):
+        api.split_tokens("navtest", Path("."))
+
+
+@pytest.mark.navsim
+def test_split_tokens_apply_navsims_scene_filter(tmp_path):
+    pytest.importorskip("navsim")
+    scene_filter = api.split_scene_filter("navtest")
+    assert len(scene_filter.tokens) == 12146 and scene_filter.num_history_frames == 4
+    wanted_token = scene_filter.tokens[0]
+    frames = [{"token": f"other{i}", "roadblock_ids": ["r"]} for i in range(scene_filter.num_frames)]
+    frames[scene_filter.num_history_frames - 1]["token"] = wanted_token
+    (tmp_path / f"{scene_filter.log_names[0]}.pkl").write_bytes(pickle.dumps(frames))
+    # A log outside the split's log list is ignored even when it holds a split token.
+    (tmp_path / "not_a_navtest_log.pkl").write_bytes(pickle.dumps(frames))
+    assert api.split_tokens("navtest", tmp_path) == [wanted_token]
+    with pytest.raises(ValueError, match="navtset"):
+        api.split_tokens("navtset", tmp_path)
+    with pytest.raises(ValueError, match="does not exist"):
+        api.split_tokens("navtest", tmp_path / "missing")

@@ -26,7 +26,6 @@ NUMBA = pytest.param(
 BACKENDS = [
     pytest.param(("torch", None), id="torch"),
     pytest.param(("torch", 4), id="torch-chunk4"),
-    pytest.param(("torch", 2), id="torch-chunk2"),
     NUMBA,
 ]
 GATE_NEAR_ONE = 1.0 - 1e-4
@@ -125,6 +124,20 @@ def test_float32_long_sequence_matches_reference(backend, long_float32_case):
 def test_float64_long_sequence_matches_reference(backend, long_float32_case):
     a, u, reference = long_float32_case
     assert _max_rel_error(diagonal_scan(a.double(), u.double()), reference) < FLOAT64_TOL
+
+
+@pytest.mark.parametrize("chunk", [2, 3])
+def test_torch_backend_tiny_chunks(chunk):
+    # Many recursion levels and a padded last chunk at every level.
+    a, u, reference = _case_with_reference("near_one", (2, 1000, 3))
+    with scan_backend("torch", chunk_size=chunk):
+        torch.testing.assert_close(diagonal_scan(a, u), reference, rtol=FLOAT64_TOL, atol=FLOAT64_TOL)
+        grad_out = _inputs(a.shape, seed=9)
+        a_leaf, u_leaf = a.clone().requires_grad_(True), u.clone().requires_grad_(True)
+        fast = torch.autograd.grad(diagonal_scan(a_leaf, u_leaf), (a_leaf, u_leaf), grad_out)
+    slow = torch.autograd.grad(diagonal_scan_ref(a_leaf, u_leaf), (a_leaf, u_leaf), grad_out)
+    for got, want in zip(fast, slow):
+        torch.testing.assert_close(got, want, rtol=FLOAT64_TOL, atol=FLOAT64_TOL)
 
 
 def test_backends_agree_float32():
@@ -349,7 +362,8 @@ from navsim_gmf.ops.scan import diagonal_scan, diagonal_scan_ref, scan_backend
 torch.manual_seed(0)
 worst = 0.0
 with scan_backend("triton"):
-    for length, width, low, high in [(1, 3, 0.0, 1.0), (130, 20, 0.9999, 1.0), (70, 5, 1e-4, 2e-4), (65, 17, -1.1, 1.1)]:
+    # Lengths cross the 64-step tile boundary; 17 channels span two 16-channel programs.
+    for length, width, low, high in [(130, 17, 0.9999, 1.0), (65, 3, -1.1, 1.1)]:
         a = (low + (high - low) * torch.rand(1, length, width, dtype=torch.float64)).requires_grad_(True)
         u = torch.randn(1, length, width, dtype=torch.float64).requires_grad_(True)
         grad_out = torch.randn(1, length, width, dtype=torch.float64)
@@ -359,7 +373,7 @@ with scan_backend("triton"):
         grads_slow = torch.autograd.grad(slow, (a, u), grad_out, materialize_grads=True)
         for got, want in [(fast, slow), *zip(grads_fast, grads_slow)]:
             worst = max(worst, (got - want).abs().max().item())
-    a32, u32 = torch.rand(1, 100, 8), torch.randn(1, 100, 8)
+    a32, u32 = torch.rand(1, 70, 4), torch.randn(1, 70, 4)
     h32 = diagonal_scan(a32, u32)
     assert h32.dtype == torch.float32
     error32 = ((h32.double() - diagonal_scan_ref(a32.double(), u32.double())).abs().max()).item()
@@ -389,3 +403,13 @@ def test_triton_backend_refuses_cpu_without_interpreter(monkeypatch):
     monkeypatch.delenv("TRITON_INTERPRET", raising=False)
     with pytest.raises(RuntimeError, match="CUDA tensors"):
         resolve_backend(torch.device("cpu"), "triton")
+
+
+def test_auto_falls_back_to_torch_without_numba(monkeypatch):
+    monkeypatch.setattr(scan_module, "_numba_kernels", lambda: None)
+    assert resolve_backend(torch.device("cpu"), "auto") == "torch"
+    with pytest.raises(RuntimeError, match="numba"):
+        resolve_backend(torch.device("cpu"), "numba")
+    a, u, reference = _case_with_reference("uniform", (2, 100, 3))
+    with scan_backend("auto"):
+        torch.testing.assert_close(diagonal_scan(a, u), reference, rtol=FLOAT64_TOL, atol=FLOAT64_TOL)

@@ -363,3 +363,19 @@ def test_targets_match_navsim_transfuser(seed):
     bev = bev_semantic_target(DuckMap(objects), ego, boxes, names)
     assert len(np.unique(bev)) >= 5  # the random world really exercises most classes
     np.testing.assert_array_equal(bev, ref_bev.numpy().astype(np.int64))
+
+
+@pytest.mark.navsim
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_box_corners_are_bit_identical_to_nuplan_oriented_box(dtype):
+    pytest.importorskip("navsim")
+    from nuplan.common.actor_state.oriented_box import OrientedBox
+    from nuplan.common.actor_state.state_representation import StateSE2
+
+    rng = np.random.default_rng(5)
+    boxes = rng.uniform(-40, 40, (500, 7)).astype(dtype)
+    boxes[:, 3:6] = np.abs(boxes[:, 3:6]) / 5
+    for values in boxes:
+        reference = OrientedBox(StateSE2(values[0], values[1], values[6]), values[3], values[4], values[5])
+        expected = np.asarray(reference.geometry.exterior.coords)
+        np.testing.assert_array_equal(box_corners(values.astype(np.float64), dtype), expected)

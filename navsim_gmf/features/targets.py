@@ -25,6 +25,7 @@ provides another. Layers are matched by ``.name`` so a stand-in enum works too.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
@@ -35,8 +36,8 @@ from shapely import affinity
 from navsim_gmf.navsim_api import SemanticMapLayer, make_point
 
 # Box layout of NAVSIM Annotations.boxes (BoundingBoxIndex): x, y, z, length, width, height, heading.
-BOX_X, BOX_Y, BOX_Z, BOX_LENGTH, BOX_WIDTH, BOX_HEIGHT, BOX_HEADING = range(7)
 BOX_SIZE = 7
+BOX_X, BOX_Y, BOX_Z, BOX_LENGTH, BOX_WIDTH, BOX_HEIGHT, BOX_HEADING = range(BOX_SIZE)
 # Agent target layout (TransFuser BoundingBox2DIndex): x, y, heading, length, width.
 AGENT_STATE_COLUMNS = (BOX_X, BOX_Y, BOX_HEADING, BOX_LENGTH, BOX_WIDTH)
 AGENT_STATE_SIZE = len(AGENT_STATE_COLUMNS)
@@ -288,14 +289,20 @@ def _linestring_mask(map_api: Any, ego_pose: np.ndarray, layer_names: Sequence[s
     return _canvas_to_mask(canvas)
 
 
-def box_corners(box: np.ndarray) -> np.ndarray:
+def box_corners(box: np.ndarray, trig_dtype: Any = np.float64) -> np.ndarray:
     """(5, 2) corners front-left, rear-left, rear-right, front-right, front-left of one box.
 
-    Written with the same arithmetic as nuplan's OrientedBox (lateral offset along heading + pi/2)
-    so the truncated pixel corners are bit-identical to TransFuser's.
+    Written with the arithmetic nuplan's OrientedBox performs under NAVSIM's numpy 1.x, so the
+    truncated pixel corners are bit-identical to TransFuser's: the lateral offset goes along
+    heading + pi/2 (evaluated in float64), while cos/sin of the heading itself are evaluated in the
+    annotation's dtype (``trig_dtype``: float32 for NAVSIM's float32 boxes), everything else in
+    float64. Python floats keep this independent of the installed numpy's promotion rules.
     """
     x, y, heading = float(box[BOX_X]), float(box[BOX_Y]), float(box[BOX_HEADING])
     half_length, half_width = float(box[BOX_LENGTH]) / 2.0, float(box[BOX_WIDTH]) / 2.0
+    heading_in_dtype = np.asarray(heading, dtype=trig_dtype)
+    cos_h, sin_h = float(np.cos(heading_in_dtype)), float(np.sin(heading_in_dtype))
+    cos_lateral, sin_lateral = math.cos(heading + QUARTER_TURN), math.sin(heading + QUARTER_TURN)
     corners = []
     for lon, lat in (
         (half_length, half_width),
@@ -303,21 +310,23 @@ def box_corners(box: np.ndarray) -> np.ndarray:
         (-half_length, -half_width),
         (half_length, -half_width),
     ):
-        corners.append(
-            (
-                x + (lat * np.cos(heading + QUARTER_TURN) + lon * np.cos(heading)),
-                y + (lat * np.sin(heading + QUARTER_TURN) + lon * np.sin(heading)),
-            )
-        )
+        corners.append((x + (lat * cos_lateral + lon * cos_h), y + (lat * sin_lateral + lon * sin_h)))
     corners.append(corners[0])
     return np.asarray(corners, dtype=np.float64)
 
 
-def _box_mask(boxes: np.ndarray, names: Sequence[str], wanted: Sequence[str], config: TargetConfig) -> np.ndarray:
+def _trig_dtype(boxes: Any) -> Any:
+    dtype = np.asarray(boxes).dtype
+    return dtype if np.issubdtype(dtype, np.floating) else np.float64
+
+
+def _box_mask(
+    boxes: np.ndarray, names: Sequence[str], wanted: Sequence[str], trig_dtype: Any, config: TargetConfig
+) -> np.ndarray:
     canvas = _canvas(config)
     for box, name in zip(boxes, names):
         if name in wanted:
-            cv2.fillPoly(canvas, [_to_pixels(box_corners(box), config)], color=MASK_ON)
+            cv2.fillPoly(canvas, [_to_pixels(box_corners(box, trig_dtype), config)], color=MASK_ON)
     return _canvas_to_mask(canvas)
 
 
@@ -342,6 +351,7 @@ def bev_semantic_target(
     ego_pose = np.asarray(ego_pose_global, dtype=np.float64)
     if ego_pose.shape != (POSE_SIZE,) or not np.all(np.isfinite(ego_pose)):
         raise ValueError(f"bev_semantic_target: ego_pose_global must be finite (3,), got {ego_pose}")
+    trig_dtype = _trig_dtype(boxes)
     boxes = _boxes_array(boxes, names)
     semantic = np.zeros(config.bev_shape, dtype=np.int64)
     # Drawn in class order: a later class overwrites an earlier one where they overlap.
@@ -349,9 +359,9 @@ def bev_semantic_target(
         (BEV_ROAD, lambda: _polygon_mask(map_api, ego_pose, config.road_layers, config)),
         (BEV_WALKWAYS, lambda: _polygon_mask(map_api, ego_pose, config.walkway_layers, config)),
         (BEV_CENTERLINE, lambda: _linestring_mask(map_api, ego_pose, config.centerline_layers, config)),
-        (BEV_STATIC_OBJECTS, lambda: _box_mask(boxes, names, config.static_object_names, config)),
-        (BEV_VEHICLES, lambda: _box_mask(boxes, names, config.vehicle_names, config)),
-        (BEV_PEDESTRIANS, lambda: _box_mask(boxes, names, config.pedestrian_names, config)),
+        (BEV_STATIC_OBJECTS, lambda: _box_mask(boxes, names, config.static_object_names, trig_dtype, config)),
+        (BEV_VEHICLES, lambda: _box_mask(boxes, names, config.vehicle_names, trig_dtype, config)),
+        (BEV_PEDESTRIANS, lambda: _box_mask(boxes, names, config.pedestrian_names, trig_dtype, config)),
     )
     for label, make_mask in masks:
         semantic[make_mask()] = label

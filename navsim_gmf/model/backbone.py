@@ -58,9 +58,10 @@ class BackboneConfig:
     image_architecture: str = "resnet34"
     # timm architecture of the LiDAR encoder, always trained from scratch (as TransFuser).
     lidar_architecture: str = "resnet34"
-    # Channels of the LiDAR BEV input; the agent sets it from the pillar kind (14 for the paper's
-    # 14-D pillars, 8 for 8-D pillars, 1 or 2 for TransFuser's histogram).
-    lidar_in_channels: int = 14
+    # Channels of the LiDAR BEV input (14 for the paper's 14-D pillars, 8 for 8-D pillars, 1 or 2
+    # for TransFuser's histogram). None: derived from the pillar kind by GMFDriveConfig, so
+    # switching `features.pillars.kind` needs no second override; set it to build a backbone alone.
+    lidar_in_channels: Optional[int] = None
     # Load ImageNet weights into the camera encoder (TransFuser does); False trains it from scratch.
     pretrained: bool = True
     # Local .pth / .safetensors state dict of the timm camera model, used instead of the timm hub
@@ -88,7 +89,7 @@ class BackboneConfig:
             raise ValueError("image_architecture must name a timm model")
         if not self.lidar_architecture:
             raise ValueError("lidar_architecture must name a timm model")
-        if self.lidar_in_channels <= 0:
+        if self.lidar_in_channels is not None and self.lidar_in_channels <= 0:
             raise ValueError(f"lidar_in_channels must be positive, got {self.lidar_in_channels}")
         if self.pretrained_path is not None and not self.pretrained:
             raise ValueError(
@@ -210,6 +211,11 @@ class GMFBackbone(nn.Module):
 
     def __init__(self, config: BackboneConfig) -> None:
         super().__init__()
+        if config.lidar_in_channels is None:
+            raise ValueError(
+                "BackboneConfig.lidar_in_channels is None: set it, or build the backbone through "
+                "GMFDriveConfig, which derives it from features.pillars"
+            )
         self.config = config
         self.image_encoder = create_image_encoder(config)
         self.lidar_encoder = timm.create_model(

@@ -25,7 +25,7 @@ Backends (see docs/scan.md for the maths and measured speed):
 The paper's closed form h_t = P_t * cumsum(u_s / P_s), P_t = prod a, is deliberately not used:
 P_t underflows (and 1 / P_s overflows) in float32 after a few dozen steps of ordinary gates.
 
-Both backends compute in float32 (float64 when an input is float64) and return the promoted input
+Every backend computes in float32 (float64 when an input is float64) and returns the promoted input
 dtype; the op is autocast-safe because it casts explicitly and contains no autocast-listed ops.
 Gradients use a custom autograd Function whose backward is the same recurrence run in reverse on
 shifted gates.
@@ -384,7 +384,10 @@ def _triton_kernels():
 
 
 def resolve_backend(device: torch.device, backend: Optional[str] = None) -> str:
-    """The concrete backend ("torch" or "numba") that runs for tensors on ``device``."""
+    """The concrete backend ("torch", "numba" or "triton") that runs for tensors on ``device``.
+
+    Raises ValueError for an unknown name and RuntimeError when a forced backend cannot run there.
+    """
     backend = _CONFIG.backend if backend is None else backend
     if backend not in SCAN_BACKENDS:
         raise ValueError(f"scan backend must be one of {SCAN_BACKENDS}, got {backend!r}")

@@ -80,7 +80,7 @@ config:
   backbone:
     image_architecture: resnet34
     lidar_architecture: resnet34
-    lidar_in_channels: 14
+    lidar_in_channels: null
     pretrained: true
     pretrained_path: null
     stage_channels: null

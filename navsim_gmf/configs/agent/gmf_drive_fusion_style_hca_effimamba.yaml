@@ -8,6 +8,5 @@ config:
     pillars:
       kind: 14d
   backbone:
-    lidar_in_channels: 14
     fusion:
       variant: hca_effimamba

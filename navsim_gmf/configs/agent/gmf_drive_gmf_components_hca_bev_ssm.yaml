@@ -8,7 +8,6 @@ config:
     pillars:
       kind: 14d
   backbone:
-    lidar_in_channels: 14
     fusion:
       variant: gmf
       use_hca: true

@@ -8,6 +8,5 @@ config:
     pillars:
       kind: 8d
   backbone:
-    lidar_in_channels: 8
     fusion:
       variant: gmf

@@ -8,6 +8,5 @@ config:
     pillars:
       kind: histogram
   backbone:
-    lidar_in_channels: 1
     fusion:
       variant: sa

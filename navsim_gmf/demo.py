@@ -1,0 +1,579 @@
+"""``navsim-gmf demo``: synthetic split -> train GMF-Drive and its SA variant on CPU -> held-out report.
+
+Pipeline (docs/demo.md): generate a training and a held-out split of the procedural world
+(``navsim_gmf.synth``, different seeds, same map), build the agent's features and targets once (kept
+as tensors in ``<out>/cache``), compute k-means anchors on the training trajectories, train the
+``small_cpu`` GMF-Drive and the same network with TransFuser's self-attention fusion (``sa``) for the
+same wall-clock budget (two processes, one core each), then evaluate both and a constant-velocity
+baseline on the held-out scenes: L2 at 1/2/3/4 s, collision rate against the annotated boxes of the
+future frames, off-road rate against the map's drivable area. Writes ``metrics.md``, ``metrics.json``,
+``loss_curves.png``, per-sample pictures and the checkpoints into ``<out>/report``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+import torch
+
+EXIT_OK = 0
+VARIANT_GMF, VARIANT_SA = "gmf", "sa"
+RUN_NAMES = {VARIANT_GMF: "GMF-Drive", VARIANT_SA: "GMF-Drive w/ SA fusion (TransFuser-style)"}
+CV_NAME, EXPERT_NAME = "constant velocity", "expert (GT, sanity)"
+TRAIN_SPLIT, HELDOUT_SPLIT = "demo_train", "demo_heldout"
+# Held-out logs draw their routes and traffic from another seed stream (the map is shared).
+HELDOUT_SEED_OFFSET = 1_000_003
+FEATURE_KEYS = ("camera_feature", "lidar_feature", "status_feature")
+TARGET_KEYS = ("trajectory", "agent_states", "agent_labels", "bev_semantic_map")
+POSE_INTERVAL_S = 0.5
+L2_HORIZONS_S = (1.0, 2.0, 3.0, 4.0)
+# status_feature = command (4) | velocity (2) | acceleration (2)  (features/status.py)
+VELOCITY_COLUMNS = slice(4, 6)
+# nuPlan's ego vehicle (Chrysler Pacifica, nuplan get_pacifica_parameters): the box around the rear axle.
+EGO_LENGTH_M, EGO_WIDTH_M, EGO_REAR_AXLE_TO_CENTRE_M = 5.176, 2.297, 1.461
+# Map layers whose polygons make the drivable area (nuPlan's DRIVABLE_AREA layers minus car parks,
+# which the expert never uses) and the query radius that covers a 4 s plan (m).
+DRIVABLE_LAYERS = ("LANE", "LANE_CONNECTOR", "INTERSECTION")
+DRIVABLE_QUERY_RADIUS_M = 80.0
+BOX_X, BOX_Y, BOX_LENGTH, BOX_WIDTH, BOX_HEADING = 0, 1, 3, 4, 6
+RESULTS_FILE, METRICS_JSON, METRICS_MD, LOSS_PNG = "train_result.pt", "metrics.json", "metrics.md", "loss_curves.png"
+PROGRESS_INTERVAL_S = 1.0
+
+
+@dataclass
+class DemoConfig:
+    """Sizes and budgets of one demo run (``--quick`` shrinks all of them)."""
+
+    out: str = "navsim_gmf_demo"  # output folder (data/, cache/, report/)
+    seed: int = 0
+    # Training wall-clock budget of each model (minutes); both train at the same time, one core each.
+    minutes: float = 4.0
+    # Optional step cap per model (0 = only the time budget), e.g. to compare at equal steps.
+    max_steps: int = 0
+    # Synthetic world: logs x 2 Hz frames. Scenes are cut every `scene_stride` frames (1 = every frame
+    # is a current frame once), so 12 logs x 40 frames give 12 x 27 = 324 training samples.
+    train_logs: int = 12
+    heldout_logs: int = 4
+    frames_per_log: int = 40
+    scene_stride: int = 1
+    held_out_stride: int = 3  # sparser held-out windows: less correlated, faster to evaluate
+    # Raw camera size (H, W); the builder crops by fractions, so any size works. Small = fast rendering.
+    image_size: Tuple[int, int] = (180, 320)
+    batch_size: int = 8
+    # Faster than the paper's 1e-4 because the run is minutes, not 100 epochs; constant schedule.
+    lr: float = 5e-4
+    num_modes: int = 20
+    num_pictures: int = 4
+    # Threads per training process (torch and numba). One per process avoids oversubscribing a
+    # shared 2-core machine (numba's parallel scan slowed 30x under contention).
+    threads: int = 1
+    parallel: bool = True  # train the two variants in two processes at once
+    variants: Tuple[str, ...] = (VARIANT_GMF, VARIANT_SA)
+
+    def __post_init__(self) -> None:
+        for name in ("train_logs", "heldout_logs", "frames_per_log", "scene_stride", "held_out_stride",
+                     "batch_size", "num_modes", "threads"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"DemoConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.frames_per_log < 14:
+            raise ValueError(f"DemoConfig.frames_per_log must be >= 14 (4 history + 10 future), got {self.frames_per_log}")
+        if not self.minutes > 0 and self.max_steps < 1:
+            raise ValueError("DemoConfig.minutes must be > 0 (or max_steps >= 1)")
+        if self.max_steps < 0 or self.num_pictures < 0:
+            raise ValueError("DemoConfig.max_steps and num_pictures must be >= 0")
+        if not self.lr > 0:
+            raise ValueError(f"DemoConfig.lr must be > 0, got {self.lr}")
+        unknown = [v for v in self.variants if v not in RUN_NAMES]
+        if unknown or not self.variants:
+            raise ValueError(f"DemoConfig.variants must be a non-empty subset of {sorted(RUN_NAMES)}, got {self.variants}")
+
+
+QUICK_OVERRIDES: Dict[str, Any] = {
+    "minutes": 0.25, "max_steps": 6, "train_logs": 1, "heldout_logs": 1, "frames_per_log": 16,
+    "scene_stride": 1, "held_out_stride": 1, "image_size": (72, 128), "batch_size": 3, "num_modes": 3,
+    "num_pictures": 1, "lr": 1e-3,
+}
+
+
+def agent_overrides(config: DemoConfig, variant: str, anchors_path: Optional[str]) -> Dict[str, Any]:
+    """The GMFDriveConfig overrides of one demo model: the small_cpu preset + fusion variant."""
+    from navsim_gmf.presets import preset
+
+    overrides = preset("small_cpu")
+    overrides["backbone"]["fusion"] = {"variant": variant}
+    overrides["planner"]["num_modes"] = int(config.num_modes)
+    overrides["optimizer"] = {"lr": float(config.lr), "schedule": "constant"}
+    if anchors_path is None:
+        overrides["use_builtin_anchors"] = True
+    else:
+        overrides["anchors_path"] = str(anchors_path)
+    return overrides
+
+
+# --------------------------------------------------------------------------------------------------
+# Data: split generation, features, targets and evaluation geometry
+# --------------------------------------------------------------------------------------------------
+def _to_current_frame(points_xy: np.ndarray, from_pose: np.ndarray, to_pose: np.ndarray) -> Tuple[np.ndarray, float]:
+    """Ego-frame points of the frame at global pose ``from_pose`` -> the frame at ``to_pose``; + heading offset."""
+    c, s = math.cos(from_pose[2]), math.sin(from_pose[2])
+    global_xy = np.stack([c * points_xy[:, 0] - s * points_xy[:, 1] + from_pose[0],
+                          s * points_xy[:, 0] + c * points_xy[:, 1] + from_pose[1]], axis=1)
+    c, s = math.cos(to_pose[2]), math.sin(to_pose[2])
+    relative = global_xy - to_pose[None, :2]
+    local = np.stack([c * relative[:, 0] + s * relative[:, 1], -s * relative[:, 0] + c * relative[:, 1]], axis=1)
+    return local, float(from_pose[2] - to_pose[2])
+
+
+def future_boxes_in_current_frame(scene: Any, num_poses: int) -> List[np.ndarray]:
+    """Per future frame i = 1..num_poses: (M, 5) boxes x, y, heading, length, width in the *current* ego frame."""
+    current = int(scene.scene_metadata.num_history_frames) - 1
+    origin = np.asarray(scene.frames[current].ego_status.ego_pose, np.float64)
+    boxes_per_step = []
+    for step in range(1, num_poses + 1):
+        frame = scene.frames[current + step]
+        boxes = np.asarray(frame.annotations.boxes, np.float64).reshape(-1, 7)
+        xy, heading_offset = _to_current_frame(boxes[:, [BOX_X, BOX_Y]], np.asarray(frame.ego_status.ego_pose), origin)
+        boxes_per_step.append(np.stack([xy[:, 0], xy[:, 1], boxes[:, BOX_HEADING] + heading_offset,
+                                        boxes[:, BOX_LENGTH], boxes[:, BOX_WIDTH]], axis=1))
+    return boxes_per_step
+
+
+def drivable_area_in_current_frame(scene: Any) -> Any:
+    """Union of lane, lane-connector and intersection polygons near the ego, in the current ego frame (shapely)."""
+    from shapely import affinity
+    from shapely.geometry import Point
+    from shapely.ops import unary_union
+
+    current = int(scene.scene_metadata.num_history_frames) - 1
+    x, y, heading = (float(v) for v in scene.frames[current].ego_status.ego_pose)
+    layers = [_layer(name) for name in DRIVABLE_LAYERS]
+    objects = scene.map_api.get_proximal_map_objects(Point(x, y), DRIVABLE_QUERY_RADIUS_M, layers)
+    polygons = [obj.polygon for layer in layers for obj in objects.get(layer, [])]
+    area = unary_union(polygons).buffer(0)
+    area = affinity.translate(area, -x, -y)
+    return affinity.rotate(area, -heading, origin=(0.0, 0.0), use_radians=True)
+
+
+def _layer(name: str) -> Any:
+    from navsim_gmf.synth.reader import SemanticMapLayer
+
+    return SemanticMapLayer[name]
+
+
+def camera_calibrations(scene: Any) -> Dict[str, Any]:
+    """PinholeCamera of cam_l0 / cam_f0 / cam_r0 at the current frame (for the projection pictures)."""
+    from navsim_gmf.viz import PinholeCamera
+
+    cameras = scene.frames[int(scene.scene_metadata.num_history_frames) - 1].cameras
+    return {name: PinholeCamera.from_navsim(getattr(cameras, name)) for name in ("cam_l0", "cam_f0", "cam_r0")}
+
+
+def build_samples(data_root: Path, split: str, stride: int, agent_config: Any, with_eval: bool,
+                  description: str) -> Dict[str, Any]:
+    """Features and targets of every scene of a split, stacked; with ``with_eval`` also the evaluation geometry."""
+    from tqdm import tqdm
+
+    from navsim_gmf.features.builders import GMFFeatureBuilder, GMFTargetBuilder
+    from navsim_gmf.synth.reader import SynthSceneLoader
+
+    loader = SynthSceneLoader(data_root, split, frame_interval=stride)
+    feature_builder = GMFFeatureBuilder(agent_config.features)
+    target_builder = GMFTargetBuilder(agent_config.targets)
+    num_poses = int(agent_config.targets.num_trajectory_poses)
+    features: Dict[str, List[torch.Tensor]] = {key: [] for key in FEATURE_KEYS}
+    targets: Dict[str, List[torch.Tensor]] = {key: [] for key in TARGET_KEYS}
+    evaluation: Dict[str, list] = {"boxes": [], "drivable": [], "cameras": []}
+    for token in tqdm(loader.tokens, desc=description, leave=False, file=sys.stdout, mininterval=PROGRESS_INTERVAL_S):
+        scene = loader.get_scene_from_token(token)
+        for key, value in feature_builder.compute_features(scene.get_agent_input()).items():
+            features[key].append(value)
+        for key, value in target_builder.compute_targets(scene).items():
+            targets[key].append(value)
+        if with_eval:
+            evaluation["boxes"].append(future_boxes_in_current_frame(scene, num_poses))
+            evaluation["drivable"].append(drivable_area_in_current_frame(scene))
+            evaluation["cameras"].append(camera_calibrations(scene))
+    if not loader.tokens:
+        raise RuntimeError(f"split {split} under {data_root} has no scenes")
+    samples = {"tokens": list(loader.tokens),
+               "features": {key: torch.stack(values) for key, values in features.items()},
+               "targets": {key: torch.stack(values) for key, values in targets.items()}}
+    # The BEV classes fit a byte; int64 is restored per batch (4x less cache memory).
+    samples["targets"]["bev_semantic_map"] = samples["targets"]["bev_semantic_map"].to(torch.uint8)
+    if with_eval:
+        samples["eval"] = evaluation
+    return samples
+
+
+def batch_of(samples: Dict[str, Any], indices: Sequence[int]) -> Tuple[Dict[str, torch.Tensor], Dict[str, torch.Tensor]]:
+    index = torch.as_tensor(list(indices), dtype=torch.long)
+    features = {key: value[index] for key, value in samples["features"].items()}
+    targets = {key: value[index] for key, value in samples["targets"].items()}
+    targets["bev_semantic_map"] = targets["bev_semantic_map"].long()
+    return features, targets
+
+
+# --------------------------------------------------------------------------------------------------
+# Training (one process per variant)
+# --------------------------------------------------------------------------------------------------
+def set_threads(threads: int) -> None:
+    torch.set_num_threads(int(threads))
+    try:
+        import numba
+
+        numba.set_num_threads(min(int(threads), numba.config.NUMBA_NUM_THREADS))
+    except ImportError:  # the pillar and scan code fall back to numpy / torch
+        pass
+
+
+def train_variant(job: Dict[str, Any]) -> Dict[str, Any]:
+    """Train one variant on the cached training samples; writes and returns its result dict.
+
+    ``job``: variant, overrides, cache (path of the training samples), out (result path), seed,
+    batch_size, seconds, max_steps, threads, position (tqdm line).
+    """
+    from tqdm import tqdm
+
+    from navsim_gmf.agent import GMFDriveAgent
+
+    set_threads(job["threads"])
+    torch.manual_seed(job["seed"])
+    samples = torch.load(job["cache"], weights_only=False)
+    agent = GMFDriveAgent(job["overrides"])
+    agent.train()
+    optimizer = agent.get_optimizers()["optimizer"]
+    rng = np.random.default_rng(job["seed"])
+    num_samples = len(samples["tokens"])
+    history: Dict[str, List[float]] = {"loss": []}
+    order: List[int] = []
+    start = time.perf_counter()
+    max_steps = int(job["max_steps"]) or sys.maxsize
+    progress = tqdm(total=None if max_steps == sys.maxsize else max_steps, desc=f"train {job['variant']}",
+                    position=int(job.get("position", 0)), file=sys.stdout, mininterval=PROGRESS_INTERVAL_S,
+                    dynamic_ncols=True)
+    step = 0
+    while step < max_steps and time.perf_counter() - start < job["seconds"]:
+        if len(order) < job["batch_size"]:
+            order.extend(rng.permutation(num_samples).tolist())
+        indices, order = order[:job["batch_size"]], order[job["batch_size"]:]
+        features, targets = batch_of(samples, indices)
+        predictions = agent.forward(features)
+        loss = agent.compute_loss(features, targets, predictions)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"{job['variant']}: non-finite loss at step {step}")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        history["loss"].append(float(loss.detach()))
+        for name, value in agent.last_loss_components.items():
+            history.setdefault(name, []).append(float(value))
+        step += 1
+        progress.update(1)
+        progress.set_postfix(loss=f"{history['loss'][-1]:.1f}")
+    progress.close()
+    result = {"variant": job["variant"], "overrides": job["overrides"], "state_dict": agent.state_dict(),
+              "history": history, "steps": step, "seconds": time.perf_counter() - start,
+              "samples_seen": step * int(job["batch_size"])}
+    torch.save(result, job["out"])
+    return result
+
+
+def _train_all(jobs: List[Dict[str, Any]], parallel: bool) -> Dict[str, Dict[str, Any]]:
+    if parallel and len(jobs) > 1:
+        # spawn: a fresh interpreter per variant (no forked torch / numba thread pools).
+        context = multiprocessing.get_context("spawn")
+        processes = [context.Process(target=train_variant, args=(job,)) for job in jobs]
+        for process in processes:
+            process.start()
+        for process in processes:
+            process.join()
+        failed = [job["variant"] for job, process in zip(jobs, processes) if process.exitcode != 0]
+        if failed:
+            raise RuntimeError(f"training of {failed} failed (see the traceback above)")
+    else:
+        for job in jobs:
+            train_variant(job)
+    return {job["variant"]: torch.load(job["out"], weights_only=False) for job in jobs}
+
+
+# --------------------------------------------------------------------------------------------------
+# Evaluation
+# --------------------------------------------------------------------------------------------------
+def constant_velocity_trajectories(status_feature: torch.Tensor, num_poses: int,
+                                   interval_s: float = POSE_INTERVAL_S) -> np.ndarray:
+    """(B, P, 3) poses of driving on at the current ego-frame velocity (heading = velocity direction)."""
+    velocity = np.asarray(status_feature[:, VELOCITY_COLUMNS], np.float64)
+    times = interval_s * np.arange(1, num_poses + 1)
+    xy = velocity[:, None, :] * times[None, :, None]
+    heading = np.arctan2(velocity[:, 1], np.maximum(velocity[:, 0], 0.0) + 1e-9)
+    return np.concatenate([xy, np.broadcast_to(heading[:, None, None], xy.shape[:2] + (1,))], axis=2)
+
+
+def l2_at_horizons(predicted: np.ndarray, ground_truth: np.ndarray,
+                   horizons_s: Sequence[float] = L2_HORIZONS_S, interval_s: float = POSE_INTERVAL_S) -> Dict[str, float]:
+    """Mean over samples of the (x, y) error at each horizon (m), and its average over horizons."""
+    error = np.linalg.norm(np.asarray(predicted)[..., :2] - np.asarray(ground_truth)[..., :2], axis=-1)
+    result = {}
+    for horizon in horizons_s:
+        index = int(round(horizon / interval_s)) - 1
+        if not 0 <= index < error.shape[1]:
+            raise ValueError(f"horizon {horizon} s is outside the {error.shape[1]} poses")
+        result[f"L2@{horizon:g}s"] = float(error[:, index].mean())
+    result["L2 avg"] = float(np.mean([result[f"L2@{h:g}s"] for h in horizons_s]))
+    return result
+
+
+def box_polygon(x: float, y: float, heading: float, length: float, width: float):
+    from shapely.geometry import Polygon
+
+    c, s = math.cos(heading), math.sin(heading)
+    half_l, half_w = 0.5 * length, 0.5 * width
+    corners = [(half_l, half_w), (half_l, -half_w), (-half_l, -half_w), (-half_l, half_w)]
+    return Polygon([(x + c * dx - s * dy, y + s * dx + c * dy) for dx, dy in corners])
+
+
+def ego_polygon(pose: np.ndarray):
+    """nuPlan's ego box at a rear-axle pose (x, y, heading)."""
+    x, y, heading = (float(v) for v in pose[:3])
+    return box_polygon(x + EGO_REAR_AXLE_TO_CENTRE_M * math.cos(heading), y + EGO_REAR_AXLE_TO_CENTRE_M * math.sin(heading),
+                       heading, EGO_LENGTH_M, EGO_WIDTH_M)
+
+
+def collides(trajectory: np.ndarray, boxes_per_step: Sequence[np.ndarray]) -> bool:
+    """Whether the ego box at waypoint i overlaps any annotated box of future frame i (same time)."""
+    for pose, boxes in zip(trajectory, boxes_per_step):
+        if len(boxes) == 0:
+            continue
+        ego = ego_polygon(pose)
+        near = np.hypot(boxes[:, 0] - pose[0], boxes[:, 1] - pose[1]) < EGO_LENGTH_M + np.hypot(boxes[:, 3], boxes[:, 4])
+        if any(ego.intersects(box_polygon(*box)) for box in boxes[near]):
+            return True
+    return False
+
+
+def off_road(trajectory: np.ndarray, drivable: Any) -> bool:
+    """Whether any waypoint (rear axle) lies outside the drivable area."""
+    from shapely.geometry import Point
+
+    return any(not drivable.covers(Point(float(p[0]), float(p[1]))) for p in trajectory)
+
+
+def trajectory_metrics(predicted: np.ndarray, ground_truth: np.ndarray, evaluation: Dict[str, list]) -> Dict[str, float]:
+    metrics = l2_at_horizons(predicted, ground_truth)
+    metrics["collision rate"] = float(np.mean([collides(p, b) for p, b in zip(predicted, evaluation["boxes"])]))
+    metrics["off-road rate"] = float(np.mean([off_road(p, d) for p, d in zip(predicted, evaluation["drivable"])]))
+    return metrics
+
+
+@torch.no_grad()
+def predict(agent: Any, samples: Dict[str, Any], batch_size: int) -> Dict[str, np.ndarray]:
+    agent.eval()
+    outputs: Dict[str, List[np.ndarray]] = {"trajectory": [], "mode_trajectories": [], "mode_logits": [], "mode_anchors": []}
+    for start in range(0, len(samples["tokens"]), batch_size):
+        features, _ = batch_of(samples, range(start, min(start + batch_size, len(samples["tokens"]))))
+        predictions = agent.forward(features)
+        outputs["trajectory"].append(predictions["trajectory"].float().numpy())
+        outputs["mode_trajectories"].append(predictions["mode_trajectories"][:, -1].float().numpy())
+        outputs["mode_logits"].append(predictions["mode_logits"][:, -1].float().numpy())
+        outputs["mode_anchors"].append(predictions["mode_anchors"].float().numpy())
+    return {key: np.concatenate(values) for key, values in outputs.items()}
+
+
+def held_out_loss(agent: Any, samples: Dict[str, Any], batch_size: int) -> float:
+    agent.eval()
+    total, count = 0.0, 0
+    with torch.no_grad():
+        for start in range(0, len(samples["tokens"]), batch_size):
+            indices = range(start, min(start + batch_size, len(samples["tokens"])))
+            features, targets = batch_of(samples, indices)
+            total += float(agent.compute_loss(features, targets, agent.forward(features))) * len(indices)
+            count += len(indices)
+    return total / count
+
+
+def format_table(rows: Dict[str, Dict[str, float]]) -> str:
+    """Markdown table: one row per method, columns L2@1..4 s, L2 avg, collision, off-road."""
+    columns = [f"L2@{h:g}s" for h in L2_HORIZONS_S] + ["L2 avg", "collision rate", "off-road rate"]
+    lines = ["| method | " + " | ".join(c + (" [m]" if c.startswith("L2") else "") for c in columns) + " |",
+             "|---|" + "---:|" * len(columns)]
+    for name, metrics in rows.items():
+        lines.append(f"| {name} | " + " | ".join(f"{metrics[c]:.3f}" for c in columns) + " |")
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------------
+# The whole run
+# --------------------------------------------------------------------------------------------------
+def run_demo(config: DemoConfig) -> Dict[str, Any]:
+    """Runs the demo and returns the metrics dict also written to ``<out>/report/metrics.json``."""
+    from navsim_gmf.agent import GMFDriveAgent
+    from navsim_gmf.config import resolve_config
+    from navsim_gmf.model.planner.anchors import compute_anchors, save_anchors
+    from navsim_gmf.synth import generate_split
+    from navsim_gmf import viz
+
+    wall_start = time.perf_counter()
+    timings: Dict[str, float] = {}
+    set_threads(config.threads)
+    out = Path(config.out)
+    data, cache, report = out / "data", out / "cache", out / "report"
+    for folder in (data, cache, report):
+        folder.mkdir(parents=True, exist_ok=True)
+
+    print(f"[demo] generating {config.train_logs} training + {config.heldout_logs} held-out logs "
+          f"x {config.frames_per_log} frames ({config.image_size[0]}x{config.image_size[1]} cameras) in {data}")
+    stage = time.perf_counter()
+    generate_split(data, TRAIN_SPLIT, config.train_logs, config.frames_per_log, config.seed, tuple(config.image_size))
+    generate_split(data, HELDOUT_SPLIT, config.heldout_logs, config.frames_per_log, config.seed + HELDOUT_SEED_OFFSET,
+                   tuple(config.image_size), write_maps=False)  # same map config: the first call wrote it
+    timings["generate_s"] = time.perf_counter() - stage
+
+    stage = time.perf_counter()
+    base_config = resolve_config(agent_overrides(config, VARIANT_GMF, None))
+    train = build_samples(data, TRAIN_SPLIT, config.scene_stride, base_config, False, "features (train)")
+    heldout = build_samples(data, HELDOUT_SPLIT, config.held_out_stride, base_config, True, "features (held-out)")
+    anchors = compute_anchors(train["targets"]["trajectory"].numpy(), num_modes=config.num_modes, seed=config.seed)
+    anchors_path = report / "anchors.npy"
+    save_anchors(anchors_path, anchors)
+    train_cache = cache / "train_samples.pt"
+    torch.save(train, train_cache)
+    timings["features_s"] = time.perf_counter() - stage
+    print(f"[demo] {len(train['tokens'])} training and {len(heldout['tokens'])} held-out samples; "
+          f"{config.num_modes} k-means anchors -> {anchors_path}")
+
+    jobs = []
+    for position, variant in enumerate(config.variants):
+        jobs.append({"variant": variant, "overrides": agent_overrides(config, variant, str(anchors_path.resolve())),
+                     "cache": str(train_cache), "out": str(cache / f"{variant}_{RESULTS_FILE}"), "seed": config.seed,
+                     "batch_size": config.batch_size, "seconds": 60.0 * config.minutes, "max_steps": config.max_steps,
+                     "threads": config.threads, "position": position})
+    print(f"[demo] training {', '.join(config.variants)} for {config.minutes:g} min each"
+          + (f" (at most {config.max_steps} steps)" if config.max_steps else "")
+          + (" in parallel" if config.parallel and len(jobs) > 1 else ""))
+    stage = time.perf_counter()
+    results = _train_all(jobs, config.parallel)
+    timings["train_s"] = time.perf_counter() - stage
+
+    stage = time.perf_counter()
+    ground_truth = heldout["targets"]["trajectory"].numpy().astype(np.float64)
+    num_poses = ground_truth.shape[1]
+    rows: Dict[str, Dict[str, float]] = {}
+    training: Dict[str, Dict[str, Any]] = {}
+    predictions: Dict[str, Dict[str, np.ndarray]] = {}
+    for variant in config.variants:
+        result = results[variant]
+        agent = GMFDriveAgent(result["overrides"])
+        agent.load_state_dict(result["state_dict"])
+        checkpoint = report / f"{variant}.pt"
+        torch.save(agent.state_dict(), checkpoint)
+        (report / f"{variant}.config.json").write_text(json.dumps(result["overrides"], indent=1))
+        predictions[variant] = predict(agent, heldout, config.batch_size)
+        rows[RUN_NAMES[variant]] = trajectory_metrics(predictions[variant]["trajectory"].astype(np.float64), ground_truth,
+                                                      heldout["eval"])
+        history = result["history"]["loss"]
+        window = max(1, min(len(history) // 5, 20))
+        training[variant] = {
+            "steps": result["steps"], "seconds": result["seconds"], "samples_seen": result["samples_seen"],
+            "epochs": result["samples_seen"] / len(train["tokens"]),
+            "loss_first": float(np.mean(history[:window])) if history else float("nan"),
+            "loss_last": float(np.mean(history[-window:])) if history else float("nan"),
+            "heldout_loss": held_out_loss(agent, heldout, config.batch_size),
+            "checkpoint": str(checkpoint),
+        }
+    constant_velocity = constant_velocity_trajectories(heldout["features"]["status_feature"], num_poses)
+    rows[CV_NAME] = trajectory_metrics(constant_velocity, ground_truth, heldout["eval"])
+    rows[EXPERT_NAME] = trajectory_metrics(ground_truth, ground_truth, heldout["eval"])
+    timings["evaluate_s"] = time.perf_counter() - stage
+
+    stage = time.perf_counter()
+    viz.save_loss_curves(report / LOSS_PNG, {RUN_NAMES[v]: results[v]["history"] for v in config.variants},
+                         title="training loss per step (thin: raw, thick: running mean)")
+    pictures = _pictures(config, heldout, predictions, base_config, report)
+    timings["pictures_s"] = time.perf_counter() - stage
+    timings["total_s"] = time.perf_counter() - wall_start
+
+    metrics = {"methods": rows, "training": training, "timings": timings, "config": asdict(config),
+               "num_train_samples": len(train["tokens"]), "num_heldout_samples": len(heldout["tokens"]),
+               "pictures": [str(p) for p in pictures], "anchors": str(anchors_path)}
+    (report / METRICS_JSON).write_text(json.dumps(metrics, indent=1, default=str))
+    table = format_table(rows)
+    training_lines = ["| model | steps | epochs | train loss first -> last | held-out loss |", "|---|---:|---:|---|---:|"]
+    for variant, info in training.items():
+        training_lines.append(f"| {RUN_NAMES[variant]} | {info['steps']} | {info['epochs']:.1f} | "
+                              f"{info['loss_first']:.1f} -> {info['loss_last']:.1f} | {info['heldout_loss']:.1f} |")
+    (report / METRICS_MD).write_text(
+        f"# navsim-gmf demo\n\n{len(train['tokens'])} training / {len(heldout['tokens'])} held-out synthetic scenes, "
+        f"seed {config.seed}, {config.minutes:g} min of CPU training per model.\n\n{table}\n\n"
+        + "\n".join(training_lines) + "\n\n"
+        + f"Wall time: {timings['total_s']:.0f} s ("
+        + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in timings.items() if k != "total_s") + ")\n")
+    print()
+    print(table)
+    print()
+    print("\n".join(training_lines))
+    print(f"\n[demo] report in {report} ({timings['total_s']:.0f} s)")
+    return metrics
+
+
+def _pictures(config: DemoConfig, heldout: Dict[str, Any], predictions: Dict[str, Dict[str, np.ndarray]],
+              agent_config: Any, report: Path) -> List[Path]:
+    from navsim_gmf import viz
+
+    count = min(config.num_pictures, len(heldout["tokens"]))
+    picks = np.linspace(0, len(heldout["tokens"]) - 1, count).round().astype(int) if count else []
+    pillars = agent_config.features.pillars
+    written: List[Path] = []
+    for rank, index in enumerate(picks):
+        token = heldout["tokens"][index]
+        features = {key: value[index] for key, value in heldout["features"].items()}
+        for variant, prediction in predictions.items():
+            written.append(viz.save_sample_figure(
+                report / f"sample{rank}_{variant}.png", features["camera_feature"], features["lidar_feature"],
+                heldout["targets"]["bev_semantic_map"][index].long(), prediction["trajectory"][index],
+                heldout["targets"]["trajectory"][index], prediction["mode_trajectories"][index],
+                prediction["mode_logits"][index], prediction["mode_anchors"][index], heldout["eval"]["cameras"][index],
+                agent_config.features.camera, title=f"{RUN_NAMES[variant]}: held-out scene {token}"))
+        written.append(viz.save_pillar_channels(features["lidar_feature"].numpy(), pillars.channel_names,
+                                                report / f"sample{rank}_pillars.png",
+                                                title=f"normalised pillar channels, scene {token}"))
+    return written
+
+
+def demo_main(argv: Optional[Sequence[str]] = None) -> int:
+    """``navsim-gmf demo [--out DIR] [--minutes M] [--seed S] [--quick]``."""
+    defaults = DemoConfig()
+    parser = argparse.ArgumentParser(prog="navsim-gmf demo", description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default=defaults.out, help="output folder (data/, cache/, report/)")
+    parser.add_argument("--minutes", type=float, default=None, help=f"training minutes per model (default {defaults.minutes:g})")
+    parser.add_argument("--max-steps", type=int, default=None, help="step cap per model (default: time budget only)")
+    parser.add_argument("--seed", type=int, default=defaults.seed)
+    parser.add_argument("--train-logs", type=int, default=None)
+    parser.add_argument("--heldout-logs", type=int, default=None)
+    parser.add_argument("--threads", type=int, default=defaults.threads, help="threads per training process")
+    parser.add_argument("--sequential", action="store_true", help="train the variants one after the other")
+    parser.add_argument("--variants", default=",".join(defaults.variants), help="comma-separated: gmf,sa")
+    parser.add_argument("--quick", action="store_true", help="tiny run (1-2 minutes) for tests and smoke checks")
+    args = parser.parse_args(argv)
+    values: Dict[str, Any] = dict(QUICK_OVERRIDES) if args.quick else {}
+    values.update(out=args.out, seed=args.seed, threads=args.threads, parallel=not args.sequential,
+                  variants=tuple(v.strip() for v in args.variants.split(",") if v.strip()))
+    for name in ("minutes", "max_steps", "train_logs", "heldout_logs"):
+        if getattr(args, name) is not None:
+            values[name] = getattr(args, name)
+    run_demo(DemoConfig(**values))
+    return EXIT_OK
+
+
+__all__ = ["DemoConfig", "QUICK_OVERRIDES", "run_demo", "demo_main", "train_variant", "build_samples",
+           "constant_velocity_trajectories", "l2_at_horizons", "collides", "off_road", "ego_polygon",
+           "trajectory_metrics", "format_table", "agent_overrides"]

@@ -1,0 +1,101 @@
+"""navsim-gmf demo: the metrics on hand-made inputs, and a quick end-to-end run."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("shapely")
+
+from navsim_gmf import demo  # noqa: E402
+
+
+def test_constant_velocity_exact():
+    status = torch.zeros(2, 8)
+    status[0, 4:6] = torch.tensor([4.0, 0.0])
+    status[1, 4:6] = torch.tensor([3.0, 3.0])
+    poses = demo.constant_velocity_trajectories(status, num_poses=4)
+    np.testing.assert_allclose(poses[0, :, :2], [[2, 0], [4, 0], [6, 0], [8, 0]])
+    np.testing.assert_allclose(poses[1, -1], [6.0, 6.0, math.pi / 4], atol=1e-9)
+
+
+def test_l2_at_horizons_exact():
+    gt = np.zeros((2, 8, 3))
+    predicted = gt.copy()
+    predicted[0, :, 0] = np.arange(1, 9)  # error = waypoint index + 1 for sample 0, 0 for sample 1
+    metrics = demo.l2_at_horizons(predicted, gt)
+    assert metrics == {"L2@1s": 1.0, "L2@2s": 2.0, "L2@3s": 3.0, "L2@4s": 4.0, "L2 avg": 2.5}
+    with pytest.raises(ValueError, match="outside"):
+        demo.l2_at_horizons(predicted, gt, horizons_s=(5.0,))
+
+
+def test_ego_polygon_is_nuplans_box_ahead_of_the_rear_axle():
+    polygon = demo.ego_polygon(np.array([10.0, 5.0, math.pi / 2]))
+    assert polygon.area == pytest.approx(demo.EGO_LENGTH_M * demo.EGO_WIDTH_M)
+    assert polygon.centroid.x == pytest.approx(10.0)
+    assert polygon.centroid.y == pytest.approx(5.0 + demo.EGO_REAR_AXLE_TO_CENTRE_M)
+
+
+def test_collision_uses_the_box_of_the_same_time():
+    trajectory = np.array([[5.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
+    box_far = np.array([[30.0, 0.0, 0.0, 4.0, 2.0]])
+    box_at_10 = np.array([[10.0 + demo.EGO_REAR_AXLE_TO_CENTRE_M + 4.0, 0.0, 0.0, 4.0, 2.0]])  # 0.4 m overlap at 10 m
+    assert demo.collides(trajectory, [box_far, box_at_10])
+    assert not demo.collides(trajectory, [box_at_10, box_far])  # at 5 m the box is 7 m ahead: no overlap
+    assert not demo.collides(trajectory, [np.zeros((0, 5)), np.zeros((0, 5))])
+
+
+def test_off_road_against_a_polygon():
+    from shapely.geometry import box
+
+    area = box(-1.0, -2.0, 20.0, 2.0)
+    assert not demo.off_road(np.array([[0.0, 0.0], [20.0, 2.0]]), area)  # the boundary counts as drivable
+    assert demo.off_road(np.array([[0.0, 0.0], [10.0, 2.5]]), area)
+
+
+def test_to_current_frame_round_trip():
+    points = np.array([[1.0, 2.0], [-3.0, 0.5]])
+    pose_a, pose_b = np.array([5.0, -2.0, 0.3]), np.array([1.0, 4.0, -1.2])
+    there, heading = demo._to_current_frame(points, pose_a, pose_b)
+    back, heading_back = demo._to_current_frame(there, pose_b, pose_a)
+    np.testing.assert_allclose(back, points, atol=1e-12)
+    assert heading == pytest.approx(-heading_back) == pytest.approx(1.5)
+    same, _ = demo._to_current_frame(points, pose_a, pose_a)
+    np.testing.assert_allclose(same, points, atol=1e-12)
+
+
+def test_demo_config_validation():
+    with pytest.raises(ValueError, match="frames_per_log"):
+        demo.DemoConfig(frames_per_log=10)
+    with pytest.raises(ValueError, match="variants"):
+        demo.DemoConfig(variants=("gmf", "nope"))
+    with pytest.raises(ValueError, match="batch_size"):
+        demo.DemoConfig(batch_size=0)
+
+
+def test_format_table_lists_every_method():
+    metrics = {"L2@1s": 0.5, "L2@2s": 1.0, "L2@3s": 1.5, "L2@4s": 2.0, "L2 avg": 1.25, "collision rate": 0.0,
+               "off-road rate": 0.25}
+    table = demo.format_table({"a": metrics, "b": metrics})
+    assert table.count("\n") == 3 and "| a | 0.500 | 1.000 | 1.500 | 2.000 | 1.250 | 0.000 | 0.250 |" in table
+
+
+def test_quick_demo_end_to_end(tmp_path):
+    assert demo.demo_main(["--quick", "--out", str(tmp_path)]) == 0
+    report = tmp_path / "report"
+    for name in ("metrics.json", "metrics.md", "loss_curves.png", "anchors.npy", "gmf.pt", "sa.pt",
+                 "sample0_gmf.png", "sample0_sa.png", "sample0_pillars.png", "gmf.config.json"):
+        assert (report / name).is_file(), name
+    metrics = json.loads((report / "metrics.json").read_text())
+    assert set(metrics["methods"]) == {demo.RUN_NAMES["gmf"], demo.RUN_NAMES["sa"], demo.CV_NAME, demo.EXPERT_NAME}
+    for values in metrics["methods"].values():
+        assert all(math.isfinite(v) for v in values.values())
+    assert metrics["methods"][demo.EXPERT_NAME]["L2@4s"] == 0.0
+    for info in metrics["training"].values():
+        assert info["steps"] >= 3
+        # Full-batch training on the 3 quick samples: the loss must fall.
+        assert info["loss_last"] < info["loss_first"]
