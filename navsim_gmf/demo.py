@@ -16,10 +16,9 @@ import argparse
 import json
 import math
 import multiprocessing
-import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
@@ -57,21 +56,23 @@ class DemoConfig:
     out: str = "navsim_gmf_demo"  # output folder (data/, cache/, report/)
     seed: int = 0
     # Training wall-clock budget of each model (minutes); both train at the same time, one core each.
-    minutes: float = 4.0
+    minutes: float = 5.0
     # Optional step cap per model (0 = only the time budget), e.g. to compare at equal steps.
     max_steps: int = 0
     # Synthetic world: logs x 2 Hz frames. Scenes are cut every `scene_stride` frames (1 = every frame
-    # is a current frame once), so 12 logs x 40 frames give 12 x 27 = 324 training samples.
-    train_logs: int = 12
-    heldout_logs: int = 4
+    # is a current frame once), so 8 logs x 40 frames give 8 x 27 = 216 training samples.
+    train_logs: int = 8
+    heldout_logs: int = 3
     frames_per_log: int = 40
     scene_stride: int = 1
     held_out_stride: int = 3  # sparser held-out windows: less correlated, faster to evaluate
     # Raw camera size (H, W); the builder crops by fractions, so any size works. Small = fast rendering.
     image_size: Tuple[int, int] = (180, 320)
-    batch_size: int = 8
+    batch_size: int = 4
+    # ResNet stage widths of both encoders (small_cpu keeps ResNet-18's 64, 128, 256, 512).
+    stage_channels: Tuple[int, ...] = (16, 32, 64, 512)
     # Faster than the paper's 1e-4 because the run is minutes, not 100 epochs; constant schedule.
-    lr: float = 5e-4
+    lr: float = 1e-3
     num_modes: int = 20
     num_pictures: int = 4
     # Threads per training process (torch and numba). One per process avoids oversubscribing a
@@ -111,6 +112,8 @@ def agent_overrides(config: DemoConfig, variant: str, anchors_path: Optional[str
 
     overrides = preset("small_cpu")
     overrides["backbone"]["fusion"] = {"variant": variant}
+    # Narrow early stages (the last keeps ResNet's 512, which the neck requires): 1.8x faster steps.
+    overrides["backbone"]["stage_channels"] = list(config.stage_channels)
     overrides["planner"]["num_modes"] = int(config.num_modes)
     overrides["optimizer"] = {"lr": float(config.lr), "schedule": "constant"}
     if anchors_path is None:
@@ -213,6 +216,45 @@ def build_samples(data_root: Path, split: str, stride: int, agent_config: Any, w
     if with_eval:
         samples["eval"] = evaluation
     return samples
+
+
+def _generate(jobs: List[Tuple[str, int, int, Tuple[int, int], int, bool]], data: str) -> None:
+    from navsim_gmf.synth import generate_split
+
+    for split, num_logs, frames, image_size, seed, write_maps in jobs:
+        generate_split(data, split, num_logs, frames, seed, tuple(image_size), write_maps=write_maps)
+
+
+def generate_data(config: DemoConfig, data: Path) -> List[str]:
+    """Writes the training logs (as two splits, one per process) and the held-out split; returns the training split names.
+
+    Each split has its own seed stream; only the first job writes the (shared) map.
+    """
+    first = (config.train_logs + 1) // 2
+    counts = [first, config.train_logs - first] if config.parallel else [config.train_logs]
+    train_jobs = [(f"{TRAIN_SPLIT}{index}", count, config.frames_per_log, tuple(config.image_size), config.seed + index,
+                   index == 0) for index, count in enumerate(counts) if count > 0]
+    heldout_job = (HELDOUT_SPLIT, config.heldout_logs, config.frames_per_log, tuple(config.image_size),
+                   config.seed + HELDOUT_SEED_OFFSET, False)
+    if config.parallel and len(train_jobs) > 1:
+        # The map (written by the first job) must exist before anything reads it; nothing reads it here.
+        context = multiprocessing.get_context("spawn")
+        child = context.Process(target=_generate, args=([train_jobs[1], heldout_job], str(data)))
+        child.start()
+        _generate([train_jobs[0]], str(data))
+        child.join()
+        if child.exitcode != 0:
+            raise RuntimeError("synthetic data generation failed in the helper process (see above)")
+    else:
+        _generate(train_jobs + [heldout_job], str(data))
+    return [job[0] for job in train_jobs]
+
+
+def concatenate_samples(parts: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
+    """One sample dict from several (training splits); evaluation geometry is not concatenated."""
+    return {"tokens": [token for part in parts for token in part["tokens"]],
+            "features": {key: torch.cat([part["features"][key] for part in parts]) for key in parts[0]["features"]},
+            "targets": {key: torch.cat([part["targets"][key] for part in parts]) for key in parts[0]["targets"]}}
 
 
 def batch_of(samples: Dict[str, Any], indices: Sequence[int]) -> Tuple[Dict[str, torch.Tensor], Dict[str, torch.Tensor]]:
@@ -419,7 +461,6 @@ def run_demo(config: DemoConfig) -> Dict[str, Any]:
     from navsim_gmf.agent import GMFDriveAgent
     from navsim_gmf.config import resolve_config
     from navsim_gmf.model.planner.anchors import compute_anchors, save_anchors
-    from navsim_gmf.synth import generate_split
     from navsim_gmf import viz
 
     wall_start = time.perf_counter()
@@ -433,14 +474,13 @@ def run_demo(config: DemoConfig) -> Dict[str, Any]:
     print(f"[demo] generating {config.train_logs} training + {config.heldout_logs} held-out logs "
           f"x {config.frames_per_log} frames ({config.image_size[0]}x{config.image_size[1]} cameras) in {data}")
     stage = time.perf_counter()
-    generate_split(data, TRAIN_SPLIT, config.train_logs, config.frames_per_log, config.seed, tuple(config.image_size))
-    generate_split(data, HELDOUT_SPLIT, config.heldout_logs, config.frames_per_log, config.seed + HELDOUT_SEED_OFFSET,
-                   tuple(config.image_size), write_maps=False)  # same map config: the first call wrote it
+    train_splits = generate_data(config, data)
     timings["generate_s"] = time.perf_counter() - stage
 
     stage = time.perf_counter()
     base_config = resolve_config(agent_overrides(config, VARIANT_GMF, None))
-    train = build_samples(data, TRAIN_SPLIT, config.scene_stride, base_config, False, "features (train)")
+    train = concatenate_samples([build_samples(data, split, config.scene_stride, base_config, False, f"features ({split})")
+                                 for split in train_splits])
     heldout = build_samples(data, HELDOUT_SPLIT, config.held_out_stride, base_config, True, "features (held-out)")
     anchors = compute_anchors(train["targets"]["trajectory"].numpy(), num_modes=config.num_modes, seed=config.seed)
     anchors_path = report / "anchors.npy"

@@ -27,6 +27,7 @@ from hydra.utils import instantiate  # noqa: E402
 from navsim_gmf import navsim_api  # noqa: E402
 from navsim_gmf.agent import GMFDriveAgent  # noqa: E402
 from navsim_gmf.presets import preset  # noqa: E402
+from navsim_gmf.smoke import preset_overrides  # noqa: E402
 
 pytestmark = pytest.mark.navsim
 
@@ -55,22 +56,8 @@ TRAIN_STEPS = 2
 STRAIGHT_COMMAND = np.array([0, 1, 0, 0])
 
 
-def flat_overrides(tree: Dict[str, Any], prefix: str) -> List[str]:
-    """``{"a": {"b": 1}}`` -> ``["<prefix>.a.b=1"]``: a preset as Hydra command-line overrides."""
-    lines: List[str] = []
-    for key, value in tree.items():
-        path = f"{prefix}.{key}"
-        if isinstance(value, dict):
-            lines += flat_overrides(value, path)
-        elif isinstance(value, bool):
-            lines.append(f"{path}={str(value).lower()}")
-        else:
-            lines.append(f"{path}={value}")
-    return lines
-
-
 def small_overrides() -> List[str]:
-    return flat_overrides({**preset("small_cpu"), "use_builtin_anchors": True}, "agent.config")
+    return preset_overrides("small_cpu", builtin_anchors=True)
 
 
 def small_config() -> Dict[str, Any]:
@@ -259,3 +246,47 @@ def test_v1_trajectory_uses_navsim_default_sampling():
     assert_navsim_trajectory(trajectory)
     default = navsim_dataclasses.Trajectory(np.zeros((NUM_POSES, POSE_DIMS), np.float32)).trajectory_sampling
     assert trajectory.trajectory_sampling.time_horizon == default.time_horizon
+
+
+# NAVSIM script -> (its Hydra config module, config name), as each script's CONFIG_PATH / CONFIG_NAME say.
+SCRIPT_CONFIGS = {
+    "run_dataset_caching.py": ("training", "default_training"),
+    "run_training.py": ("training", "default_training"),
+    "run_metric_caching.py": ("metric_caching", "default_metric_caching"),
+    "run_pdm_score.py": ("pdm_scoring", "default_run_pdm_score"),
+    "run_pdm_score_one_stage.py": ("pdm_scoring", "default_run_pdm_score"),
+    "run_create_submission_pickle.py": ("pdm_scoring", "default_run_create_submission_pickle"),
+}
+CONFIG_PACKAGE = "navsim.planning.script.config"
+
+
+def test_smoke_command_lines_compose_in_navsim_hydra_configs(tmp_path, monkeypatch):
+    smoke = pytest.importorskip("navsim_gmf.smoke")
+    monkeypatch.setenv("NAVSIM_EXP_ROOT", str(tmp_path))
+    monkeypatch.setenv("OPENSCENE_DATA_ROOT", str(tmp_path))
+    package = smoke.locate_navsim(None)
+    version = smoke.navsim_version(package)
+    assert version == navsim_api.NAVSIM_VERSION
+    paths = smoke.SmokePaths(tmp_path)
+    steps = smoke.build_steps(smoke.SmokeConfig(out=tmp_path), paths, package, version)
+    assert [Path(step.argv[1]).name for step in steps][-1] == "run_create_submission_pickle.py"
+    for step in steps:
+        script = Path(step.argv[1])
+        assert script.is_file(), script
+        module, name = SCRIPT_CONFIGS[script.name]
+        GlobalHydra.instance().clear()
+        try:
+            with initialize_config_module(config_module=f"{CONFIG_PACKAGE}.{module}", version_base=None):
+                cfg = compose(name, overrides=step.argv[2:])
+        finally:
+            GlobalHydra.instance().clear()
+        assert cfg.train_test_split.data_split == smoke.SPLIT
+        assert cfg.worker._target_.endswith("Sequential")
+        if "agent=gmf_drive" in step.argv:
+            assert cfg.agent._target_ == "navsim_gmf.agent.GMFDriveAgent"
+            assert cfg.agent.config.use_builtin_anchors is True
+        if step.name.startswith("pdm_") or step.name in ("metric_caching", "submission"):
+            assert cfg.train_test_split.scene_filter.frame_interval == smoke.SCORING_FRAME_INTERVAL
+        if step.name == "training":
+            assert cfg.trainer.params.accelerator == "cpu" and list(cfg.val_logs) == smoke.log_names(
+                smoke.SmokeConfig(out=tmp_path))[-1:]

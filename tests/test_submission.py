@@ -55,6 +55,14 @@ def _write(tmp_path, obj):
     return path
 
 
+def _bypassing_checks(trajectory_cls, poses):
+    # NAVSIM's Trajectory asserts its shape; a patched agent or another tool may still write one.
+    valid = trajectory_cls(_poses())
+    broken = trajectory_cls.__new__(trajectory_cls)
+    broken.__dict__.update({**valid.__dict__, "poses": poses})
+    return broken
+
+
 def _poses(value=0.0):
     return np.full((8, 3), value, dtype=np.float32)
 
@@ -76,7 +84,7 @@ def test_missing_tokens_and_bad_trajectories_are_named(tmp_path, trajectory_cls)
         "good": trajectory_cls(_poses()),
         "nan": trajectory_cls(np.full((8, 3), np.nan, dtype=np.float32)),
         "f64": trajectory_cls(np.zeros((8, 3), dtype=np.float64)),
-        "short": trajectory_cls(np.zeros((6, 3), dtype=np.float32)),
+        "short": _bypassing_checks(trajectory_cls, np.zeros((6, 3), dtype=np.float32)),
     }
     path = _write(tmp_path, {**METADATA, "predictions": [predictions]})
     report = validate_submission(load_submission(path), expected_tokens=["good", "nan", "f64", "short", "lost"])
