@@ -597,6 +597,8 @@ def demo_main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--minutes", type=float, default=None, help=f"training minutes per model (default {defaults.minutes:g})")
     parser.add_argument("--max-steps", type=int, default=None, help="step cap per model (default: time budget only)")
     parser.add_argument("--seed", type=int, default=defaults.seed)
+    parser.add_argument("--lr", type=float, default=None, help=f"AdamW learning rate (default {defaults.lr:g})")
+    parser.add_argument("--batch-size", type=int, default=None, help=f"training batch (default {defaults.batch_size})")
     parser.add_argument("--train-logs", type=int, default=None)
     parser.add_argument("--heldout-logs", type=int, default=None)
     parser.add_argument("--threads", type=int, default=defaults.threads, help="threads per training process")
@@ -607,7 +609,7 @@ def demo_main(argv: Optional[Sequence[str]] = None) -> int:
     values: Dict[str, Any] = dict(QUICK_OVERRIDES) if args.quick else {}
     values.update(out=args.out, seed=args.seed, threads=args.threads, parallel=not args.sequential,
                   variants=tuple(v.strip() for v in args.variants.split(",") if v.strip()))
-    for name in ("minutes", "max_steps", "train_logs", "heldout_logs"):
+    for name in ("minutes", "max_steps", "train_logs", "heldout_logs", "lr", "batch_size"):
         if getattr(args, name) is not None:
             values[name] = getattr(args, name)
     run_demo(DemoConfig(**values))

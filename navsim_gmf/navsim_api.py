@@ -438,7 +438,8 @@ def split_tokens(split: str, data_path: Optional[Union[str, "os.PathLike[str]"]]
     ``SceneLoader`` does, so the result is the token set a submission for that split must cover.
 
     :param data_path: ``navsim_logs/<data_split>`` folder; default
-        ``$OPENSCENE_DATA_ROOT/navsim_logs/<data_split>``.
+        ``$OPENSCENE_DATA_ROOT/navsim_logs/<data_split>``; with neither, a filter that lists its
+        tokens (navtest) returns that list.
     :raises RuntimeError: without NAVSIM. :raises ValueError: when no log folder is found.
     """
     from pathlib import Path
@@ -446,6 +447,12 @@ def split_tokens(split: str, data_path: Optional[Union[str, "os.PathLike[str]"]]
     config = split_config(split)
     if data_path is None:
         root = os.environ.get(OPENSCENE_DATA_ROOT_ENV)
+        listed = config.scene_filter.get("tokens")
+        if not root and listed:
+            # navtest's filter lists its tokens: the leaderboard checks exactly these, so no data
+            # download is needed to validate a submission for it.
+            logger.info("split_tokens: %d tokens listed by the %s scene filter", len(listed), split)
+            return [str(token) for token in listed]
         if not root:
             raise ValueError(f"split_tokens: give data_path or set {OPENSCENE_DATA_ROOT_ENV}")
         data_path = Path(root) / NAVSIM_LOGS_FOLDER / str(config.data_split)

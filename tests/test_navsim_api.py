@@ -239,3 +239,11 @@ def test_split_tokens_apply_navsims_scene_filter(tmp_path):
         api.split_tokens("navtset", tmp_path)
     with pytest.raises(ValueError, match="does not exist"):
         api.split_tokens("navtest", tmp_path / "missing")
+
+
+@pytest.mark.navsim
+def test_navtest_tokens_come_from_the_scene_filter_without_data(monkeypatch):
+    pytest.importorskip("navsim")
+    monkeypatch.delenv("OPENSCENE_DATA_ROOT", raising=False)
+    tokens = api.split_tokens("navtest")
+    assert len(tokens) == 12146 and len(set(tokens)) == len(tokens)  # NAVSIM's navtest size
