@@ -77,9 +77,11 @@ def bench_config(name: str, repeats: int, warmup: int) -> Dict[str, Any]:
         for variant in agents:
             times[variant].append(time_forward(agents[variant], inputs[variant]))
     medians = {variant: statistics.median(values) for variant, values in times.items()}
+    minima = {variant: min(values) for variant, values in times.items()}
     params = {variant: sum(p.numel() for p in agent.parameters()) for variant, agent in agents.items()}
-    return {"config": name, "medians": medians, "params": params,
-            "ratio": medians[GMF_VARIANT] / medians[BASELINE_VARIANT]}
+    return {"config": name, "medians": medians, "minima": minima, "params": params,
+            "ratio": medians[GMF_VARIANT] / medians[BASELINE_VARIANT],
+            "min_ratio": minima[GMF_VARIANT] / minima[BASELINE_VARIANT]}
 
 
 def main() -> None:
@@ -94,12 +96,17 @@ def main() -> None:
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, batch {BATCH}, eval, no_grad; "
           f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; median of {args.repeats}")
-    print(f"{'config':<8}{'gmf ms':>10}{'sa ms':>10}{'gmf/sa':>9}{'gmf params':>13}{'sa params':>12}")
+    # The minimum is reported next to the median: on a shared machine bursts of load last seconds,
+    # longer than one forward, and the fastest run is the least disturbed one.
+    print(f"{'config':<8}{'gmf ms':>10}{'sa ms':>10}{'gmf/sa':>9}{'gmf min':>10}{'sa min':>10}{'min ratio':>11}"
+          f"{'gmf params':>13}{'sa params':>12}")
     for name in args.configs.split(","):
         result = bench_config(name.strip(), args.repeats, args.warmup)
         medians, params = result["medians"], result["params"]
         print(f"{result['config']:<8}{medians[GMF_VARIANT] * MS_PER_S:>10.1f}{medians[BASELINE_VARIANT] * MS_PER_S:>10.1f}"
-              f"{result['ratio']:>9.3f}{params[GMF_VARIANT]:>13,}{params[BASELINE_VARIANT]:>12,}")
+              f"{result['ratio']:>9.3f}{result['minima'][GMF_VARIANT] * MS_PER_S:>10.1f}"
+              f"{result['minima'][BASELINE_VARIANT] * MS_PER_S:>10.1f}{result['min_ratio']:>11.3f}"
+              f"{params[GMF_VARIANT]:>13,}{params[BASELINE_VARIANT]:>12,}")
 
 
 if __name__ == "__main__":

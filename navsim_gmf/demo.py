@@ -56,7 +56,7 @@ class DemoConfig:
     out: str = "navsim_gmf_demo"  # output folder (data/, cache/, report/)
     seed: int = 0
     # Training wall-clock budget of each model (minutes); both train at the same time, one core each.
-    minutes: float = 5.0
+    minutes: float = 7.0
     # Optional step cap per model (0 = only the time budget), e.g. to compare at equal steps.
     max_steps: int = 0
     # Synthetic world: logs x 2 Hz frames. Scenes are cut every `scene_stride` frames (1 = every frame
@@ -72,7 +72,7 @@ class DemoConfig:
     # ResNet stage widths of both encoders (small_cpu keeps ResNet-18's 64, 128, 256, 512).
     stage_channels: Tuple[int, ...] = (16, 32, 64, 512)
     # Faster than the paper's 1e-4 because the run is minutes, not 100 epochs; constant schedule.
-    lr: float = 1e-3
+    lr: float = 3e-3
     num_modes: int = 20
     num_pictures: int = 4
     # Threads per training process (torch and numba). One per process avoids oversubscribing a
