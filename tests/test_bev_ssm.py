@@ -189,3 +189,21 @@ def test_bad_config_and_input_raise():
     block = BEVSSMBlock(BEVSSMConfig(), 8)
     with pytest.raises(ValueError, match="expected"):
         block(torch.randn(1, 4, 8, 8))
+
+
+def test_channels_last_depthwise_conv_equals_plain_conv():
+    from navsim_gmf.model.fusion.bev_ssm import DepthwiseConv2d
+
+    torch.manual_seed(0)
+    fast = DepthwiseConv2d(6, 6, 3, padding=2, dilation=2, groups=6).double()
+    plain = torch.nn.Conv2d(6, 6, 3, padding=2, dilation=2, groups=6).double()
+    plain.load_state_dict(fast.state_dict())
+    x = torch.randn(2, 6, 9, 7, dtype=torch.float64, requires_grad=True)
+    x_plain = x.detach().clone().requires_grad_(True)
+    out, ref = fast(x), plain(x_plain)
+    assert out.is_contiguous() and out.shape == ref.shape
+    torch.testing.assert_close(out, ref, rtol=1e-12, atol=1e-12)
+    out.square().sum().backward()
+    ref.square().sum().backward()
+    torch.testing.assert_close(x.grad, x_plain.grad, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(fast.weight.grad, plain.weight.grad, rtol=1e-12, atol=1e-12)

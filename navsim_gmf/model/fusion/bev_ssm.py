@@ -112,10 +112,23 @@ class ChannelLayerNorm(nn.Module):
         return y.permute(0, 3, 1, 2).to(x.dtype)
 
 
+class DepthwiseConv2d(nn.Conv2d):
+    """Depthwise convolution computed in channels-last memory layout, returned contiguous (NCHW).
+
+    On CPU, PyTorch's NCHW depthwise kernel is 20-70x slower than its channels-last one at batch 1
+    (64 x 64 x 64, measured: 6.5 ms vs 0.09 ms, 22 ms vs 0.34 ms with dilation 2), and the fusion
+    stages run dozens of these per forward; the two layout copies cost ~0.1 ms each.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # noqa: D102
+        out = super().forward(x.contiguous(memory_format=torch.channels_last))
+        return out.contiguous()
+
+
 def depthwise_conv(channels: int, kernel_size: int, dilation: int = 1) -> nn.Conv2d:
     """'Same'-size depthwise convolution."""
     padding = dilation * (kernel_size - 1) // 2
-    return nn.Conv2d(channels, channels, kernel_size, padding=padding, dilation=dilation, groups=channels)
+    return DepthwiseConv2d(channels, channels, kernel_size, padding=padding, dilation=dilation, groups=channels)
 
 
 class DepthwiseSeparableConv(nn.Module):
