@@ -26,9 +26,10 @@ EXIT_OK, EXIT_INVALID = 0, 1
 
 
 def anchors_main(argv: Optional[Sequence[str]] = None) -> int:
-    """``navsim-gmf anchors --cache DIR --out anchors.npy [--modes 20] [--seed 0]``."""
+    """``navsim-gmf anchors (--cache DIR | --split navtrain [--data-path DIR]) --out anchors.npy``."""
     from navsim_gmf.model.planner.anchors import (
         DEFAULT_NUM_MODES,
+        DEFAULT_NUM_POSES,
         DEFAULT_TARGET_NAME,
         compute_anchors,
         save_anchors,
@@ -36,14 +37,25 @@ def anchors_main(argv: Optional[Sequence[str]] = None) -> int:
     )
 
     parser = argparse.ArgumentParser(prog="navsim-gmf anchors", description=anchors_main.__doc__)
-    parser.add_argument("--cache", type=Path, required=True,
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--cache", type=Path,
                         help="NAVSIM dataset cache (run_dataset_caching.py with agent=gmf_drive)")
+    source.add_argument("--split", help="NAVSIM train_test_split (e.g. navtrain), read with NAVSIM's SceneLoader")
+    parser.add_argument("--data-path", type=Path,
+                        help="with --split: navsim_logs/<split> folder (default: from $OPENSCENE_DATA_ROOT)")
     parser.add_argument("--out", type=Path, required=True, help="where to write the (K, 8, 2) .npy")
     parser.add_argument("--modes", type=int, default=DEFAULT_NUM_MODES, help="number of anchors K")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--target-name", default=DEFAULT_TARGET_NAME, help="cached target builder name")
+    parser.add_argument("--target-name", default=DEFAULT_TARGET_NAME, help="with --cache: cached target builder name")
     args = parser.parse_args(argv)
-    trajectories = trajectories_from_cache(args.cache, args.target_name)
+    if args.split:
+        from navsim_gmf import navsim_api
+
+        trajectories = navsim_api.split_future_trajectories(args.split, args.data_path, DEFAULT_NUM_POSES)
+    else:
+        if args.data_path:
+            parser.error("--data-path goes with --split")
+        trajectories = trajectories_from_cache(args.cache, args.target_name)
     anchors = compute_anchors(trajectories, num_modes=args.modes, seed=args.seed)
     save_anchors(args.out, anchors)
     print(f"wrote {anchors.shape[0]} anchors from {len(trajectories)} trajectories to {args.out}")

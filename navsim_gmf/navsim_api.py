@@ -442,31 +442,65 @@ def split_tokens(split: str, data_path: Optional[Union[str, "os.PathLike[str]"]]
         tokens (navtest) returns that list.
     :raises RuntimeError: without NAVSIM. :raises ValueError: when no log folder is found.
     """
-    from pathlib import Path
-
     config = split_config(split)
-    if data_path is None:
-        root = os.environ.get(OPENSCENE_DATA_ROOT_ENV)
-        listed = config.scene_filter.get("tokens")
-        if not root and listed:
-            # navtest's filter lists its tokens: the leaderboard checks exactly these, so no data
-            # download is needed to validate a submission for it.
-            logger.info("split_tokens: %d tokens listed by the %s scene filter", len(listed), split)
-            return [str(token) for token in listed]
-        if not root:
-            raise ValueError(f"split_tokens: give data_path or set {OPENSCENE_DATA_ROOT_ENV}")
-        data_path = Path(root) / NAVSIM_LOGS_FOLDER / str(config.data_split)
-    data_path = Path(data_path)
-    if not data_path.is_dir():
-        raise ValueError(f"split_tokens: log folder {data_path} does not exist")
+    listed = config.scene_filter.get("tokens")
+    if data_path is None and not os.environ.get(OPENSCENE_DATA_ROOT_ENV) and listed:
+        # navtest's filter lists its tokens: the leaderboard checks exactly these, so no data
+        # download is needed to validate a submission for it.
+        logger.info("split_tokens: %d tokens listed by the %s scene filter", len(listed), split)
+        return [str(token) for token in listed]
     from hydra.utils import instantiate
     from navsim.common.dataloader import filter_scenes
 
-    scenes = filter_scenes(data_path, instantiate(config.scene_filter))
+    scenes = filter_scenes(_split_data_path(config, data_path, "split_tokens"), instantiate(config.scene_filter))
     # v2 returns (scenes, final_frame_tokens); v1.1 the scenes dict alone.
     if isinstance(scenes, tuple):
         scenes = scenes[0]
     return list(scenes.keys())
+
+
+def _split_data_path(config: Any, data_path: Any, caller: str) -> "os.PathLike[str]":
+    from pathlib import Path
+
+    if data_path is None:
+        root = os.environ.get(OPENSCENE_DATA_ROOT_ENV)
+        if not root:
+            raise ValueError(f"{caller}: give data_path or set {OPENSCENE_DATA_ROOT_ENV}")
+        data_path = Path(root) / NAVSIM_LOGS_FOLDER / str(config.data_split)
+    data_path = Path(data_path)
+    if not data_path.is_dir():
+        raise ValueError(f"{caller}: log folder {data_path} does not exist")
+    return data_path
+
+
+def split_future_trajectories(
+    split: str, data_path: Optional[Union[str, "os.PathLike[str]"]] = None, num_poses: int = 8
+) -> np.ndarray:
+    """Expert future trajectories of every scene of ``split``, through NAVSIM's own SceneLoader.
+
+    The input of ``navsim-gmf anchors --split``: k-means runs on exactly the poses NAVSIM's
+    ``Scene.get_future_trajectory`` gives the target builder, without loading any sensor.
+
+    :param data_path: as for :func:`split_tokens`.
+    :return: (N, num_poses, 3) float32 x, y, heading in each scene's current ego frame.
+    :raises RuntimeError: without NAVSIM. :raises ValueError: no log folder, or no scene.
+    """
+    from hydra.utils import instantiate
+    from navsim.common.dataloader import SceneLoader
+
+    config = split_config(split)
+    path = _split_data_path(config, data_path, "split_future_trajectories")
+    parameters = inspect.signature(SceneLoader.__init__).parameters
+    # v2 renamed the sensor folder argument; no sensor is read, so the log folder serves.
+    sensor_keyword = "original_sensor_path" if "original_sensor_path" in parameters else "sensor_blobs_path"
+    loader = SceneLoader(
+        data_path=path, scene_filter=instantiate(config.scene_filter),
+        sensor_config=SensorConfig.build_no_sensors(), **{sensor_keyword: path},
+    )
+    if not loader.tokens:
+        raise ValueError(f"split_future_trajectories: no scene of split {split!r} in {path}")
+    poses = [loader.get_scene_from_token(token).get_future_trajectory(num_poses).poses for token in loader.tokens]
+    return np.stack(poses).astype(np.float32)
 
 
 __all__ = [

@@ -1,8 +1,8 @@
 """GMF-Drive inside real, unmodified NAVSIM (v1.1 and v2): base class, Hydra, Lightning, scoring input.
 
 Skipped without NAVSIM. Run in the NAVSIM venv (docs/navsim_smoke.md):
-    PYTHONPATH=/work/ext/navsim-v1.1:/work/main /work/navsim_venv/bin/python -m pytest tests/test_agent_navsim.py -q
-    PYTHONPATH=/work/ext/navsim-main:/work/main /work/navsim_venv/bin/python -m pytest tests/test_agent_navsim.py -q
+    PYTHONPATH=$NAVSIM_V11:. $NAVSIM_PY -m pytest tests/test_agent_navsim.py -q
+    PYTHONPATH=$NAVSIM_MAIN:. $NAVSIM_PY -m pytest tests/test_agent_navsim.py -q
 Everything runs on a one-log synthetic split (navsim_gmf.synth) read by NAVSIM's own SceneLoader,
 Dataset and map API, plus one hand-built full-resolution AgentInput.
 """
@@ -290,3 +290,16 @@ def test_smoke_command_lines_compose_in_navsim_hydra_configs(tmp_path, monkeypat
         if step.name == "training":
             assert cfg.trainer.params.accelerator == "cpu" and list(cfg.val_logs) == smoke.log_names(
                 smoke.SmokeConfig(out=tmp_path))[-1:]
+
+
+def test_anchors_from_a_split_through_navsim_scene_loader(split, tmp_path):
+    from navsim_gmf.cli import main
+    from navsim_gmf.model.planner.anchors import load_anchors
+
+    trajectories = navsim_api.split_future_trajectories("mini", split.logs_path)
+    assert trajectories.ndim == 3 and trajectories.shape[1:] == (8, 3)
+    assert np.all(trajectories[:, -1, 0] > trajectories[:, 0, 0] - 1e-3)  # the expert drives forward
+    out = tmp_path / "anchors.npy"
+    assert main(["anchors", "--split", "mini", "--data-path", str(split.logs_path), "--out", str(out),
+                 "--modes", "1"]) == 0  # the mini filter cuts one scene from this log
+    assert load_anchors(out).shape == (1, 8, 2)

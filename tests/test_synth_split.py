@@ -247,9 +247,15 @@ print("NAVSIM_OK")
 '''
 
 
+# A Python of a separate NAVSIM environment, to run this check from an environment without NAVSIM
+# (docs/navsim_install.md); with NAVSIM importable here, the current Python is used.
+NAVSIM_PYTHON_ENV = "NAVSIM_GMF_NAVSIM_PYTHON"
+NAVSIM_PATH_ENV = "NAVSIM_GMF_NAVSIM_PATH"
+
+
 def _navsim_python():
-    python = Path(os.environ.get("NAVSIM_GMF_NAVSIM_PYTHON", "/work/navsim_venv/bin/python"))
-    return python if python.is_file() else None
+    python = os.environ.get(NAVSIM_PYTHON_ENV)
+    return Path(python) if python and Path(python).is_file() else None
 
 
 @pytest.mark.navsim
@@ -265,7 +271,7 @@ def test_navsim_scene_loader_and_nuplan_map_read_the_split(split, tmp_path):
         if python is None:
             pytest.importorskip("navsim")
     env = dict(os.environ)
-    navsim_path = os.environ.get("NAVSIM_GMF_NAVSIM_PATH", "/work/ext/navsim-v1.1")
+    navsim_path = os.environ.get(NAVSIM_PATH_ENV, "")
     env["PYTHONPATH"] = os.pathsep.join(p for p in (navsim_path, env.get("PYTHONPATH", "")) if p)
     result = subprocess.run([str(python), str(script), str(split.out_root)], capture_output=True, text=True,
                             env=env, timeout=300)

@@ -41,7 +41,7 @@ def _plain_ssm_config() -> AwareSSMConfig:
 
 @dataclass
 class EffiMambaConfig:
-    """EfficientVMamba baseline block (facts: /work/shared/docs/BASELINE_FACTS.md)."""
+    """EfficientVMamba baseline block (facts: docs/attention.md)."""
 
     # The selective scan; must keep direction_aware and distance_decay off (a general-purpose SSM).
     ssm: AwareSSMConfig = field(default_factory=_plain_ssm_config)

@@ -1,6 +1,6 @@
 """The ``sa`` baseline fusion stage: TransFuser's GPT self-attention over pooled camera + LiDAR tokens.
 
-Behaviour follows NAVSIM v1.1's TransFuser (facts in /work/shared/docs/BASELINE_FACTS.md), written
+Behaviour follows NAVSIM v1.1's TransFuser (facts in docs/attention.md), written
 afresh: average-pool the camera map to 8 x 32 and the LiDAR map to 8 x 8 tokens, 1x1 conv both to a
 common width (TransFuser: the camera width, so the camera side is an identity), add a learned
 positional embedding, run a pre-LN GPT (2 layers, 4 heads, MLP x4, ReLU, dropout 0.1, final
