@@ -226,8 +226,12 @@ from navsim.common.dataloader import SceneLoader
 from navsim.common.dataclasses import SceneFilter, SensorConfig
 from nuplan.common.maps.maps_datatypes import SemanticMapLayer
 from nuplan.common.actor_state.state_representation import Point2D
-loader = SceneLoader(Path(root) / "navsim_logs/mini", Path(root) / "sensor_blobs/mini", SceneFilter(),
-                     SensorConfig.build_all_sensors(include=[3]))
+import inspect
+# v2 renamed the sensor folder argument (and put synthetic-scene arguments before sensor_config).
+keyword = "original_sensor_path" if "original_sensor_path" in inspect.signature(SceneLoader.__init__).parameters else "sensor_blobs_path"
+loader = SceneLoader(data_path=Path(root) / "navsim_logs/mini", scene_filter=SceneFilter(),
+                     sensor_config=SensorConfig.build_all_sensors(include=[3]),
+                     **{keyword: Path(root) / "sensor_blobs/mini"})
 assert len(loader) == 1, len(loader)
 scene = loader.get_scene_from_token(loader.tokens[0])
 traj = scene.get_future_trajectory(8).poses
