@@ -33,6 +33,16 @@ LOW_PERCENTILE, HIGH_PERCENTILE = 1.0, 99.0
 TRAJECTORY_COLOURS = {"gt": "#2ca02c", "pred": "#d62728", "anchor": "#bbbbbb", "mode": "#1f77b4"}
 
 
+def save_figure(fig, path: Path) -> Path:
+    """Lay out, write (creating folders) and close a figure; returns the path."""
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
 def _bev_extent(x_range: Tuple[float, float], y_range: Tuple[float, float]) -> Tuple[float, float, float, float]:
     # imshow extent as (left, right, bottom, top) in plot coordinates (horizontal = y, vertical = x).
     return (y_range[0], y_range[1], x_range[0], x_range[1])
@@ -77,12 +87,7 @@ def save_pillar_channels(
         ax.yaxis.label.set_size(6)
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_trajectories(
@@ -378,12 +383,7 @@ def save_sample_figure(
                  family="monospace", fontsize=8, transform=ax_text.transAxes)
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def _mode_summary(predicted, ground_truth, modes, mode_scores) -> str:
@@ -425,12 +425,7 @@ def save_loss_curves(path: Path, histories: Dict[str, Dict[str, Sequence[float]]
     for ax in list(axes.flat)[len(components):]:
         ax.axis("off")
     fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 RUNNING_MEAN_WINDOW = 10
