@@ -201,21 +201,6 @@ def _build_sa(
     return SelfAttentionStage(image_channels, lidar_channels, module)
 
 
-@register_fusion_variant("ca")
-def _build_ca(
-    config: FusionConfig,
-    image_channels: int,
-    lidar_channels: int,
-    stage_index: int,
-    pyramid: Tuple[int, ...],
-    image_output_used: bool,
-) -> FusionStage:
-    return _gm_fusion_skeleton(
-        config, image_channels, lidar_channels, pyramid, image_output_used,
-        channel_attention=False, ssm_block=None, hca=False,
-    )
-
-
 @register_fusion_variant("c_effimamba")
 def _build_c_effimamba(
     config: FusionConfig,
@@ -233,55 +218,49 @@ def _build_c_effimamba(
     )
 
 
-@register_fusion_variant("ca_effimamba")
-def _build_ca_effimamba(
-    config: FusionConfig,
-    image_channels: int,
-    lidar_channels: int,
-    stage_index: int,
-    pyramid: Tuple[int, ...],
-    image_output_used: bool,
-) -> FusionStage:
-    return _gm_fusion_skeleton(
-        config, image_channels, lidar_channels, pyramid, image_output_used,
-        channel_attention=False,
-        ssm_block=lambda: EfficientMambaBlock(config.effimamba, lidar_channels),
-        hca=False,
-    )
+# Variants that are the GM-Fusion skeleton with fixed parts (neighbouring rows of the fusion-style
+# table differ in one component): name -> (channel attention, parallel SSM block kind, HCA).
+SSM_BLOCK_EFFIMAMBA, SSM_BLOCK_BEV_SSM = "effimamba", "bev_ssm"
+FIXED_SKELETON_VARIANTS: Dict[str, Tuple[bool, Optional[str], bool]] = {
+    "ca": (False, None, False),
+    "ca_effimamba": (False, SSM_BLOCK_EFFIMAMBA, False),
+    "hca_effimamba": (False, SSM_BLOCK_EFFIMAMBA, True),
+    "hca_bevssm": (False, SSM_BLOCK_BEV_SSM, True),
+}
 
 
-@register_fusion_variant("hca_effimamba")
-def _build_hca_effimamba(
-    config: FusionConfig,
-    image_channels: int,
-    lidar_channels: int,
-    stage_index: int,
-    pyramid: Tuple[int, ...],
-    image_output_used: bool,
-) -> FusionStage:
-    return _gm_fusion_skeleton(
-        config, image_channels, lidar_channels, pyramid, image_output_used,
-        channel_attention=False,
-        ssm_block=lambda: EfficientMambaBlock(config.effimamba, lidar_channels),
-        hca=True,
-    )
+def _ssm_block_factory(config: FusionConfig, kind: Optional[str], channels: int) -> Optional[Callable[[], nn.Module]]:
+    if kind is None:
+        return None
+    if kind == SSM_BLOCK_EFFIMAMBA:
+        return lambda: EfficientMambaBlock(config.effimamba, channels)
+    return lambda: BEVSSMBlock(config.bev_ssm, channels)
 
 
-@register_fusion_variant("hca_bevssm")
-def _build_hca_bevssm(
-    config: FusionConfig,
-    image_channels: int,
-    lidar_channels: int,
-    stage_index: int,
-    pyramid: Tuple[int, ...],
-    image_output_used: bool,
-) -> FusionStage:
-    return _gm_fusion_skeleton(
-        config, image_channels, lidar_channels, pyramid, image_output_used,
-        channel_attention=False,
-        ssm_block=lambda: BEVSSMBlock(config.bev_ssm, lidar_channels),
-        hca=True,
-    )
+def _fixed_skeleton_factory(name: str) -> VariantFactory:
+    channel_attention, ssm_kind, hca = FIXED_SKELETON_VARIANTS[name]
+
+    def build(
+        config: FusionConfig,
+        image_channels: int,
+        lidar_channels: int,
+        stage_index: int,
+        pyramid: Tuple[int, ...],
+        image_output_used: bool,
+    ) -> FusionStage:
+        return _gm_fusion_skeleton(
+            config, image_channels, lidar_channels, pyramid, image_output_used,
+            channel_attention=channel_attention,
+            ssm_block=_ssm_block_factory(config, ssm_kind, lidar_channels),
+            hca=hca,
+        )
+
+    build.__name__ = f"_build_{name}"
+    return build
+
+
+for _name in FIXED_SKELETON_VARIANTS:
+    register_fusion_variant(_name)(_fixed_skeleton_factory(_name))
 
 
 @register_fusion_variant("gmf")
@@ -297,7 +276,7 @@ def _build_gmf(
     return _gm_fusion_skeleton(
         config, image_channels, lidar_channels, pyramid, image_output_used,
         channel_attention=use_channel_attention,
-        ssm_block=(lambda: BEVSSMBlock(config.bev_ssm, lidar_channels)) if use_bev_ssm else None,
+        ssm_block=_ssm_block_factory(config, SSM_BLOCK_BEV_SSM if use_bev_ssm else None, lidar_channels),
         hca=use_hca,
     )
 
