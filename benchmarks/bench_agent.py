@@ -40,7 +40,7 @@ def agent_config(name: str, variant: str) -> Dict[str, Any]:
         config = preset("small_cpu")
     else:
         raise ValueError(f"unknown config {name!r}; use full or small")
-    config.setdefault("backbone", {})["fusion"] = {"variant": variant}
+    config.setdefault("backbone", {}).setdefault("fusion", {})["variant"] = variant
     config["use_builtin_anchors"] = True
     return config
 

@@ -25,7 +25,8 @@ from navsim_gmf.model.heads import AgentHeadConfig, BEVSemanticHeadConfig, Perce
 from navsim_gmf.model.planner.decoder import PlannerConfig
 from navsim_gmf.optim import OptimizerConfig
 
-# Channels of the ResNet-34 LiDAR branch's last stage, which the perception neck tokenises.
+# Channels of the ResNet-18/34 LiDAR branch's last stage, which the perception neck tokenises
+# (unless backbone.stage_channels narrows it).
 RESNET34_LAST_STAGE_CHANNELS = 512
 # Total downsampling of a ResNet's last stage: the LiDAR grid / 32 gives the neck's BEV tokens.
 RESNET_OUTPUT_STRIDE = 32
@@ -72,7 +73,9 @@ class GMFDriveConfig:
             self.backbone.lidar_in_channels = pillars.num_channels
         agree("backbone.lidar_in_channels", self.backbone.lidar_in_channels,
               f"features.pillars.num_channels (kind {pillars.kind!r})", pillars.num_channels)
-        agree("neck.bev_channels", self.neck.bev_channels, "the LiDAR branch's last stage", RESNET34_LAST_STAGE_CHANNELS)
+        stages = self.backbone.stage_channels
+        last_stage = stages[-1] if stages else RESNET34_LAST_STAGE_CHANNELS
+        agree("neck.bev_channels", self.neck.bev_channels, "the LiDAR branch's last stage width", last_stage)
         grid_h, grid_w = pillars.grid_shape
         agree("neck.bev_token_height", self.neck.bev_token_height,
               f"LiDAR grid rows / {RESNET_OUTPUT_STRIDE}", grid_h // RESNET_OUTPUT_STRIDE)

@@ -4,7 +4,7 @@ Pipeline (docs/demo.md): generate a training and a held-out split of the procedu
 (``navsim_gmf.synth``, different seeds, same map), build the agent's features and targets once (kept
 as tensors in ``<out>/cache``), compute k-means anchors on the training trajectories, train the
 ``small_cpu`` GMF-Drive and the same network with TransFuser's self-attention fusion (``sa``) for the
-same wall-clock budget (two processes, one core each), then evaluate both and a constant-velocity
+same number of steps on the same batches (two processes, one core each), then evaluate both and a constant-velocity
 baseline on the held-out scenes: L2 at 1/2/3/4 s, collision rate against the annotated boxes of the
 future frames, off-road rate against the map's drivable area. Writes ``metrics.md``, ``metrics.json``,
 ``loss_curves.png``, per-sample pictures and the checkpoints into ``<out>/report``.
@@ -55,24 +55,30 @@ class DemoConfig:
 
     out: str = "navsim_gmf_demo"  # output folder (data/, cache/, report/)
     seed: int = 0
-    # Training wall-clock budget of each model (minutes); both train at the same time, one core each.
-    minutes: float = 7.0
-    # Optional step cap per model (0 = only the time budget), e.g. to compare at equal steps.
-    max_steps: int = 0
+    # Training budget of each model in optimiser steps: the same for every variant, and the same on
+    # every machine (a wall-clock budget made the result depend on the machine's speed).
+    steps: int = 1000
+    # Safety cap (minutes) per model: a slow machine stops early, and the report says so.
+    max_minutes: float = 11.0
     # Synthetic world: logs x 2 Hz frames. Scenes are cut every `scene_stride` frames (1 = every frame
-    # is a current frame once), so 8 logs x 40 frames give 8 x 27 = 216 training samples.
-    train_logs: int = 8
-    heldout_logs: int = 3
+    # is a current frame once), so 16 logs x 40 frames give 16 x 27 = 432 training samples.
+    train_logs: int = 16
+    heldout_logs: int = 6
     frames_per_log: int = 40
     scene_stride: int = 1
     held_out_stride: int = 3  # sparser held-out windows: less correlated, faster to evaluate
     # Raw camera size (H, W); the builder crops by fractions, so any size works. Small = fast rendering.
     image_size: Tuple[int, int] = (180, 320)
     batch_size: int = 4
-    # ResNet stage widths of both encoders (small_cpu keeps ResNet-18's 64, 128, 256, 512).
-    stage_channels: Tuple[int, ...] = (16, 32, 64, 512)
-    # Faster than the paper's 1e-4 because the run is minutes, not 100 epochs; constant schedule.
+    # ResNet stage widths of both encoders (small_cpu keeps ResNet-18's 64, 128, 256, 512); the
+    # perception neck follows the last one.
+    stage_channels: Tuple[int, ...] = (16, 32, 64, 128)
+    # Peak learning rate, far above the paper's 1e-4 because the run is minutes, not 100 epochs. The
+    # agent's cosine schedule runs over the step budget (its "epochs" are steps here): linear warm-up,
+    # then decay to lr * min_lr_fraction, so the last weights are not a snapshot of a noisy walk.
     lr: float = 3e-3
+    warmup_steps: int = 50
+    min_lr_fraction: float = 0.02
     num_modes: int = 20
     num_pictures: int = 4
     # Threads per training process (torch and numba). One per process avoids oversubscribing a
@@ -82,25 +88,29 @@ class DemoConfig:
     variants: Tuple[str, ...] = (VARIANT_GMF, VARIANT_SA)
 
     def __post_init__(self) -> None:
-        for name in ("train_logs", "heldout_logs", "frames_per_log", "scene_stride", "held_out_stride",
+        for name in ("steps", "train_logs", "heldout_logs", "frames_per_log", "scene_stride", "held_out_stride",
                      "batch_size", "num_modes", "threads"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"DemoConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.frames_per_log < 14:
             raise ValueError(f"DemoConfig.frames_per_log must be >= 14 (4 history + 10 future), got {self.frames_per_log}")
-        if not self.minutes > 0 and self.max_steps < 1:
-            raise ValueError("DemoConfig.minutes must be > 0 (or max_steps >= 1)")
-        if self.max_steps < 0 or self.num_pictures < 0:
-            raise ValueError("DemoConfig.max_steps and num_pictures must be >= 0")
+        if not self.max_minutes > 0:
+            raise ValueError(f"DemoConfig.max_minutes must be > 0, got {self.max_minutes}")
+        if self.num_pictures < 0:
+            raise ValueError("DemoConfig.num_pictures must be >= 0")
         if not self.lr > 0:
             raise ValueError(f"DemoConfig.lr must be > 0, got {self.lr}")
+        if not 0 <= self.warmup_steps < self.steps:
+            raise ValueError(f"DemoConfig.warmup_steps must lie in [0, steps), got {self.warmup_steps}")
+        if not 0.0 < self.min_lr_fraction <= 1.0:
+            raise ValueError(f"DemoConfig.min_lr_fraction must lie in (0, 1], got {self.min_lr_fraction}")
         unknown = [v for v in self.variants if v not in RUN_NAMES]
         if unknown or not self.variants:
             raise ValueError(f"DemoConfig.variants must be a non-empty subset of {sorted(RUN_NAMES)}, got {self.variants}")
 
 
 QUICK_OVERRIDES: Dict[str, Any] = {
-    "minutes": 0.25, "max_steps": 6, "train_logs": 1, "heldout_logs": 1, "frames_per_log": 16,
+    "steps": 6, "max_minutes": 0.5, "warmup_steps": 0, "train_logs": 1, "heldout_logs": 1, "frames_per_log": 16,
     "scene_stride": 1, "held_out_stride": 1, "image_size": (72, 128), "batch_size": 3, "num_modes": 3,
     "num_pictures": 1, "lr": 1e-3,
 }
@@ -111,11 +121,15 @@ def agent_overrides(config: DemoConfig, variant: str, anchors_path: Optional[str
     from navsim_gmf.presets import preset
 
     overrides = preset("small_cpu")
-    overrides["backbone"]["fusion"] = {"variant": variant}
-    # Narrow early stages (the last keeps ResNet's 512, which the neck requires): 1.8x faster steps.
+    overrides["backbone"].setdefault("fusion", {})["variant"] = variant
+    # Narrow stages: 2.6x fewer seconds per step than ResNet-18's widths (docs/demo.md).
     overrides["backbone"]["stage_channels"] = list(config.stage_channels)
+    overrides["neck"]["bev_channels"] = int(config.stage_channels[-1])
     overrides["planner"]["num_modes"] = int(config.num_modes)
-    overrides["optimizer"] = {"lr": float(config.lr), "schedule": "constant"}
+    # The cosine schedule is stepped once per optimiser step by the demo's loop: "epochs" are steps.
+    overrides["optimizer"] = {"lr": float(config.lr), "schedule": "cosine", "max_epochs": int(config.steps),
+                              "warmup_epochs": int(config.warmup_steps),
+                              "min_lr": float(config.lr * config.min_lr_fraction)}
     if anchors_path is None:
         overrides["use_builtin_anchors"] = True
     else:
@@ -282,7 +296,8 @@ def train_variant(job: Dict[str, Any]) -> Dict[str, Any]:
     """Train one variant on the cached training samples; writes and returns its result dict.
 
     ``job``: variant, overrides, cache (path of the training samples), out (result path), seed,
-    batch_size, seconds, max_steps, threads, position (tqdm line).
+    batch_size, steps, seconds (safety cap), threads, position (tqdm line). The agent's lr scheduler
+    is stepped once per optimiser step.
     """
     from tqdm import tqdm
 
@@ -293,14 +308,15 @@ def train_variant(job: Dict[str, Any]) -> Dict[str, Any]:
     samples = torch.load(job["cache"], weights_only=False)
     agent = GMFDriveAgent(job["overrides"])
     agent.train()
-    optimizer = agent.get_optimizers()["optimizer"]
+    optimizers = agent.get_optimizers()
+    optimizer, scheduler = optimizers["optimizer"], optimizers["lr_scheduler"]["scheduler"]
     rng = np.random.default_rng(job["seed"])
     num_samples = len(samples["tokens"])
     history: Dict[str, List[float]] = {"loss": []}
     order: List[int] = []
     start = time.perf_counter()
-    max_steps = int(job["max_steps"]) or sys.maxsize
-    progress = tqdm(total=None if max_steps == sys.maxsize else max_steps, desc=f"train {job['variant']}",
+    max_steps = int(job["steps"])
+    progress = tqdm(total=max_steps, desc=f"train {job['variant']}",
                     position=int(job.get("position", 0)), file=sys.stdout, mininterval=PROGRESS_INTERVAL_S,
                     dynamic_ncols=True)
     step = 0
@@ -316,6 +332,7 @@ def train_variant(job: Dict[str, Any]) -> Dict[str, Any]:
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
+        scheduler.step()
         history["loss"].append(float(loss.detach()))
         for name, value in agent.last_loss_components.items():
             history.setdefault(name, []).append(float(value))
@@ -323,8 +340,11 @@ def train_variant(job: Dict[str, Any]) -> Dict[str, Any]:
         progress.update(1)
         progress.set_postfix(loss=f"{history['loss'][-1]:.1f}")
     progress.close()
+    if step < max_steps:
+        print(f"[demo] {job['variant']}: stopped by the {job['seconds'] / 60:g}-minute safety cap after {step} of "
+              f"{max_steps} steps (a slow or busy machine); the report marks it", flush=True)
     result = {"variant": job["variant"], "overrides": job["overrides"], "state_dict": agent.state_dict(),
-              "history": history, "steps": step, "seconds": time.perf_counter() - start,
+              "history": history, "steps": step, "steps_budget": max_steps, "seconds": time.perf_counter() - start,
               "samples_seen": step * int(job["batch_size"])}
     torch.save(result, job["out"])
     return result
@@ -495,11 +515,10 @@ def run_demo(config: DemoConfig) -> Dict[str, Any]:
     for position, variant in enumerate(config.variants):
         jobs.append({"variant": variant, "overrides": agent_overrides(config, variant, str(anchors_path.resolve())),
                      "cache": str(train_cache), "out": str(cache / f"{variant}_{RESULTS_FILE}"), "seed": config.seed,
-                     "batch_size": config.batch_size, "seconds": 60.0 * config.minutes, "max_steps": config.max_steps,
+                     "batch_size": config.batch_size, "steps": config.steps, "seconds": 60.0 * config.max_minutes,
                      "threads": config.threads, "position": position})
-    print(f"[demo] training {', '.join(config.variants)} for {config.minutes:g} min each"
-          + (f" (at most {config.max_steps} steps)" if config.max_steps else "")
-          + (" in parallel" if config.parallel and len(jobs) > 1 else ""))
+    print(f"[demo] training {', '.join(config.variants)} for {config.steps} steps each (batch {config.batch_size}, "
+          f"safety cap {config.max_minutes:g} min)" + (" in parallel" if config.parallel and len(jobs) > 1 else ""))
     stage = time.perf_counter()
     results = _train_all(jobs, config.parallel)
     timings["train_s"] = time.perf_counter() - stage
@@ -523,7 +542,8 @@ def run_demo(config: DemoConfig) -> Dict[str, Any]:
         history = result["history"]["loss"]
         window = max(1, min(len(history) // 5, 20))
         training[variant] = {
-            "steps": result["steps"], "seconds": result["seconds"], "samples_seen": result["samples_seen"],
+            "steps": result["steps"], "steps_budget": result["steps_budget"], "seconds": result["seconds"],
+            "samples_seen": result["samples_seen"],
             "epochs": result["samples_seen"] / len(train["tokens"]),
             "loss_first": float(np.mean(history[:window])) if history else float("nan"),
             "loss_last": float(np.mean(history[-window:])) if history else float("nan"),
@@ -549,11 +569,13 @@ def run_demo(config: DemoConfig) -> Dict[str, Any]:
     table = format_table(rows)
     training_lines = ["| model | steps | epochs | train loss first -> last | held-out loss |", "|---|---:|---:|---|---:|"]
     for variant, info in training.items():
-        training_lines.append(f"| {RUN_NAMES[variant]} | {info['steps']} | {info['epochs']:.1f} | "
+        steps = f"{info['steps']}" + ("" if info["steps"] == info["steps_budget"] else
+                                       f" of {info['steps_budget']} (stopped by the time cap)")
+        training_lines.append(f"| {RUN_NAMES[variant]} | {steps} | {info['epochs']:.1f} | "
                               f"{info['loss_first']:.1f} -> {info['loss_last']:.1f} | {info['heldout_loss']:.1f} |")
     (report / METRICS_MD).write_text(
         f"# navsim-gmf demo\n\n{len(train['tokens'])} training / {len(heldout['tokens'])} held-out synthetic scenes, "
-        f"seed {config.seed}, {config.minutes:g} min of CPU training per model.\n\n{table}\n\n"
+        f"seed {config.seed}, {config.steps} CPU training steps of batch {config.batch_size} per model.\n\n{table}\n\n"
         + "\n".join(training_lines) + "\n\n"
         + f"Wall time: {timings['total_s']:.0f} s ("
         + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in timings.items() if k != "total_s") + ")\n")
@@ -590,12 +612,13 @@ def _pictures(config: DemoConfig, heldout: Dict[str, Any], predictions: Dict[str
 
 
 def demo_main(argv: Optional[Sequence[str]] = None) -> int:
-    """``navsim-gmf demo [--out DIR] [--minutes M] [--seed S] [--quick]``."""
+    """``navsim-gmf demo [--out DIR] [--steps N] [--seed S] [--quick]``."""
     defaults = DemoConfig()
     parser = argparse.ArgumentParser(prog="navsim-gmf demo", description=__doc__.splitlines()[0])
     parser.add_argument("--out", default=defaults.out, help="output folder (data/, cache/, report/)")
-    parser.add_argument("--minutes", type=float, default=None, help=f"training minutes per model (default {defaults.minutes:g})")
-    parser.add_argument("--max-steps", type=int, default=None, help="step cap per model (default: time budget only)")
+    parser.add_argument("--steps", type=int, default=None, help=f"training steps per model (default {defaults.steps})")
+    parser.add_argument("--max-minutes", type=float, default=None,
+                        help=f"safety cap on each model's training minutes (default {defaults.max_minutes:g})")
     parser.add_argument("--seed", type=int, default=defaults.seed)
     parser.add_argument("--lr", type=float, default=None, help=f"AdamW learning rate (default {defaults.lr:g})")
     parser.add_argument("--batch-size", type=int, default=None, help=f"training batch (default {defaults.batch_size})")
@@ -609,7 +632,7 @@ def demo_main(argv: Optional[Sequence[str]] = None) -> int:
     values: Dict[str, Any] = dict(QUICK_OVERRIDES) if args.quick else {}
     values.update(out=args.out, seed=args.seed, threads=args.threads, parallel=not args.sequential,
                   variants=tuple(v.strip() for v in args.variants.split(",") if v.strip()))
-    for name in ("minutes", "max_steps", "train_logs", "heldout_logs", "lr", "batch_size"):
+    for name in ("steps", "max_minutes", "train_logs", "heldout_logs", "lr", "batch_size"):
         if getattr(args, name) is not None:
             values[name] = getattr(args, name)
     run_demo(DemoConfig(**values))

@@ -180,6 +180,27 @@ def test_bad_features_and_config_errors_name_the_problem(agent):
         resolve_config(tiny_config(**{"features.pillars.kind": "8d", "backbone.lidar_in_channels": 14}))
 
 
+def test_narrow_last_stage_needs_a_matching_neck():
+    narrow = {"backbone.stage_channels": [16, 32, 64, 128]}
+    with pytest.raises(ValueError, match="neck.bev_channels=512 but the LiDAR branch's last stage width=128"):
+        resolve_config(tiny_config(**narrow))
+    torch.manual_seed(0)
+    agent = GMFDriveAgent(tiny_config(**narrow, **{"neck.bev_channels": 128}))
+    features, targets = fake_batch(agent)
+    agent.train()
+    assert torch.isfinite(agent.compute_loss(features, targets, agent(features)))
+
+
+def test_small_preset_pools_sa_tokens_to_the_last_stage_grid():
+    """TransFuser's token grid is its inputs' stride-32 grid; the preset keeps that rule at its sizes."""
+    config = resolve_config(tiny_config(**{"backbone.fusion.variant": "sa"}))
+    sa = config.backbone.fusion.self_attention
+    camera_h, camera_w = config.features.camera.output_shape[1:]
+    lidar_h, lidar_w = config.features.pillars.grid_shape
+    assert (sa.image_token_height, sa.image_token_width) == (camera_h // 32, camera_w // 32)
+    assert (sa.lidar_token_height, sa.lidar_token_width) == (lidar_h // 32, lidar_w // 32)
+
+
 def test_sensor_config_and_builders(agent):
     sensors = agent.get_sensor_config()
     assert sensors.cam_f0 == [3] and sensors.cam_l0 == [3] and sensors.cam_r0 == [3]

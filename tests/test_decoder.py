@@ -99,6 +99,39 @@ def test_sine_embedding_values():
     torch.testing.assert_close(embed[0], torch.cat([expected_x, expected_y]))
 
 
+@pytest.mark.parametrize("space", ["metric", "normalised"])
+def test_waypoint_embedding_sees_the_configured_coordinates(space):
+    """metric (DiffusionDrive): the embedding of the denormalised metres; normalised: of the [-1, 1] values."""
+    planner = _planner(waypoint_embed_space=space)
+    seen = {}
+    planner.trajectory_embed.register_forward_pre_hook(lambda module, args: seen.update(x=args[0]))
+    noisy = torch.rand(2, K, 8, 2, generator=torch.Generator().manual_seed(3)) * 2 - 1
+    ego, agents, bev, status = _inputs()
+    planner.decode(noisy, torch.tensor([3, 7]), planner.bev_proj(bev), agents, planner._ego_memory(ego, status))
+    coords = planner.diffusion.denormalise(noisy) if space == "metric" else noisy
+    expected = sine_embedding(coords, planner.config.waypoint_embed_dim // 2).reshape(2, K, -1)
+    torch.testing.assert_close(seen["x"], expected)
+
+
+def test_metric_waypoint_embedding_resolves_half_a_metre():
+    """The finest (sin, cos) pair has period 1 in its input: half a metre flips its cosine in metric
+    coordinates (difference 2) but moves it by at most 2 pi * 0.5 / 28.45 in normalised ones."""
+    diffusion = _planner().diffusion
+    a = torch.tensor([[10.0, 0.0]])
+    b = a + torch.tensor([[0.5, 0.0]])
+    finest_cos = 1  # channel 0 = sin, 1 = cos of x at frequency 1
+    metric = sine_embedding(a, 32)[0, finest_cos] - sine_embedding(b, 32)[0, finest_cos]
+    normalised = (sine_embedding(diffusion.normalise(a), 32) - sine_embedding(diffusion.normalise(b), 32))[0, finest_cos]
+    assert float(metric.abs()) == pytest.approx(2.0, abs=1e-4)
+    half_span_m = (diffusion.config.x_max_m - diffusion.config.x_min_m) / 2
+    assert float(normalised.abs()) <= 2 * math.pi * 0.5 / half_span_m
+
+
+def test_unknown_waypoint_embed_space_is_rejected():
+    with pytest.raises(ValueError, match="waypoint_embed_space"):
+        _config(waypoint_embed_space="polar")
+
+
 def test_training_is_stochastic_eval_is_seeded(monkeypatch):
     planner = _planner()
     inputs = _inputs()

@@ -237,6 +237,7 @@ config:
     num_modes: 20
     num_poses: 8
     waypoint_embed_dim: 64
+    waypoint_embed_space: metric
     bev_channels: 64
     bev_range_m: 32.0
     sampling_heads: 8

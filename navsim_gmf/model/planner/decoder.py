@@ -40,6 +40,7 @@ SINE_TEMPERATURE = 10000.0
 SINE_SCALE = 2.0 * math.pi
 # Half the channels of a sinusoidal embedding are sines, half cosines.
 SIN_COS = 2
+WAYPOINT_EMBED_SPACES = ("metric", "normalised")
 
 
 @dataclass
@@ -60,6 +61,10 @@ class PlannerConfig:
     num_poses: int = 8
     # Channels of the sine embedding of one waypoint (half for x, half for y); 64 as DiffusionDrive.
     waypoint_embed_dim: int = 64
+    # Coordinates the waypoint sine embedding sees: "metric" (metres, as DiffusionDrive, whose finest
+    # period is 1 m) or "normalised" (the [-1, 1] diffusion space, finest period about 28 m: too
+    # coarse to tell waypoints a metre apart; kept for ablation, see docs/planner.md).
+    waypoint_embed_space: str = "metric"
     # Channels of the FPN BEV map (lifted to d_model by a 1x1 conv) and its metric half-extent (m).
     bev_channels: int = 64
     bev_range_m: float = 32.0
@@ -91,6 +96,8 @@ class PlannerConfig:
             raise ValueError(f"d_model must be even (sinusoidal timestep embedding), got {self.d_model}")
         if self.waypoint_embed_dim % (XY_DIMS * SIN_COS) != 0:
             raise ValueError(f"waypoint_embed_dim must be divisible by 4, got {self.waypoint_embed_dim}")
+        if self.waypoint_embed_space not in WAYPOINT_EMBED_SPACES:
+            raise ValueError(f"waypoint_embed_space must be one of {WAYPOINT_EMBED_SPACES}, got {self.waypoint_embed_space!r}")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
         if self.bev_range_m <= 0:
@@ -361,10 +368,11 @@ class TruncatedDiffusionPlanner(nn.Module):
         """
         cfg = self.config
         batch, modes = noisy_norm.shape[:2]
-        embed = sine_embedding(noisy_norm, cfg.waypoint_embed_dim // XY_DIMS)  # (B, K, P, E)
+        points_m = self.diffusion.denormalise(noisy_norm)
+        embedded = points_m if cfg.waypoint_embed_space == "metric" else noisy_norm
+        embed = sine_embedding(embedded, cfg.waypoint_embed_dim // XY_DIMS)  # (B, K, P, E)
         query = self.trajectory_embed(embed.reshape(batch, modes, -1))
         time_embed = self.time_mlp(timestep_embedding(timesteps, cfg.d_model))
-        points_m = self.diffusion.denormalise(noisy_norm)
         trajectories: List[torch.Tensor] = []
         logits: List[torch.Tensor] = []
         for layer in self.layers:
