@@ -122,7 +122,7 @@ def agent_overrides(config: DemoConfig, variant: str, anchors_path: Optional[str
 
     overrides = preset("small_cpu")
     overrides["backbone"].setdefault("fusion", {})["variant"] = variant
-    # Narrow stages: 2.6x fewer seconds per step than ResNet-18's widths (docs/demo.md).
+    # Narrow stages (last one included): 2x faster steps than (16, 32, 64, 512) (docs/demo.md).
     overrides["backbone"]["stage_channels"] = list(config.stage_channels)
     overrides["neck"]["bev_channels"] = int(config.stage_channels[-1])
     overrides["planner"]["num_modes"] = int(config.num_modes)

@@ -75,6 +75,10 @@ def test_demo_config_validation():
         demo.DemoConfig(variants=("gmf", "nope"))
     with pytest.raises(ValueError, match="batch_size"):
         demo.DemoConfig(batch_size=0)
+    with pytest.raises(ValueError, match="warmup_steps"):
+        demo.DemoConfig(steps=10, warmup_steps=10)
+    with pytest.raises(ValueError, match="max_minutes"):
+        demo.DemoConfig(max_minutes=0)
 
 
 def test_format_table_lists_every_method():
@@ -96,6 +100,25 @@ def test_quick_demo_end_to_end(tmp_path):
         assert all(math.isfinite(v) for v in values.values())
     assert metrics["methods"][demo.EXPERT_NAME]["L2@4s"] == 0.0
     for info in metrics["training"].values():
-        assert info["steps"] >= 3
+        assert info["steps"] == info["steps_budget"] == demo.QUICK_OVERRIDES["steps"]
         # Full-batch training on the 3 quick samples: the loss must fall.
         assert info["loss_last"] < info["loss_first"]
+    # A machine too slow for the step budget stops at the safety cap; the result keeps the budget to report it.
+    config = demo.DemoConfig(**demo.QUICK_OVERRIDES)
+    job = {"variant": "gmf", "overrides": demo.agent_overrides(config, "gmf", None),
+           "cache": str(tmp_path / "cache" / "train_samples.pt"), "out": str(tmp_path / "capped.pt"), "seed": 0,
+           "batch_size": 3, "steps": 1000, "seconds": 0.0, "threads": 1}
+    result = demo.train_variant(job)
+    assert (result["steps"], result["steps_budget"]) == (0, 1000)
+
+
+def test_demo_lr_follows_the_cosine_schedule_over_the_step_budget():
+    config = demo.DemoConfig(steps=100, warmup_steps=10, lr=1e-3, min_lr_fraction=0.1)
+    from navsim_gmf.optim import OptimizerConfig, _cosine_factor
+
+    optimizer = OptimizerConfig(**demo.agent_overrides(config, "gmf", None)["optimizer"])
+    lrs = [optimizer.lr * _cosine_factor(optimizer, step) for step in range(config.steps + 1)]
+    assert max(lrs) == pytest.approx(1e-3)
+    assert lrs[0] < lrs[9] < lrs[10] == pytest.approx(1e-3)  # linear warm-up to the peak
+    assert lrs[-1] == pytest.approx(1e-4)  # decays to lr * min_lr_fraction at the end of the budget
+    assert all(a >= b for a, b in zip(lrs[10:], lrs[11:]))
