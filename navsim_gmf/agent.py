@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from navsim_gmf import navsim_api
-from navsim_gmf.callbacks import LossComponentsLogger
+from navsim_gmf.callbacks import LossComponentsLogger, VisualizationCallback
 from navsim_gmf.checkpoint import load_checkpoint
 from navsim_gmf.config import GMFDriveConfig, resolve_config
 from navsim_gmf.features.builders import GMFFeatureBuilder, GMFTargetBuilder
@@ -137,8 +137,14 @@ class GMFDriveAgent(navsim_api.AbstractAgent):
         self._require_anchors("train")
         return build_optimizers(self.parameters(), self.config.optimizer)
 
-    def get_training_callbacks(self) -> List[Any]:  # noqa: D102
-        return [LossComponentsLogger()]
+    def get_training_callbacks(self) -> List[Any]:
+        """Loss components logged beside NAVSIM's total loss; validation pictures unless disabled."""
+        callbacks: List[Any] = [LossComponentsLogger()]
+        pictures = self.config.visualization
+        if pictures.enabled:
+            callbacks.append(VisualizationCallback(num_samples=pictures.num_samples,
+                                                   every_n_epochs=pictures.every_n_epochs))
+        return callbacks
 
     def compute_trajectory(self, agent_input: Any) -> Any:
         """Plan for one ``AgentInput`` on the agent's device (CPU when NAVSIM scores); CPU numpy out."""

@@ -17,6 +17,7 @@ from typing import Any, List, Mapping, Optional, Union
 
 from omegaconf import DictConfig, OmegaConf
 
+from navsim_gmf.callbacks import VisualizationConfig
 from navsim_gmf.features.builders import FeatureConfig
 from navsim_gmf.features.targets import TargetConfig
 from navsim_gmf.losses import LossConfig
@@ -50,6 +51,8 @@ class GMFDriveConfig:
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
+    # Validation pictures drawn by the agent's training callbacks.
+    visualization: VisualizationConfig = field(default_factory=VisualizationConfig)
     # K-means trajectory anchors (.npy of shape (num_modes, num_poses, 2)) made by
     # ``navsim-gmf anchors``. Required to train; at inference the checkpoint carries them.
     anchors_path: Optional[str] = None

@@ -232,3 +232,16 @@ def test_compute_trajectory_returns_cpu_float32_trajectory(agent):
     trajectory = clone.compute_trajectory(agent_input=None)
     assert isinstance(trajectory, navsim_api.Trajectory)
     assert trajectory.poses.dtype == np.float32 and trajectory.poses.shape == (8, 3)
+
+
+def test_training_callbacks_draw_validation_pictures_unless_disabled():
+    from navsim_gmf.callbacks import LossComponentsLogger, VisualizationCallback
+
+    torch.manual_seed(0)
+    callbacks = GMFDriveAgent(tiny_config(**{"visualization.num_samples": 2})).get_training_callbacks()
+    assert [type(c) for c in callbacks] == [LossComponentsLogger, VisualizationCallback]
+    assert callbacks[1].num_samples == 2
+    quiet = GMFDriveAgent(tiny_config(**{"visualization.enabled": False})).get_training_callbacks()
+    assert [type(c) for c in quiet] == [LossComponentsLogger]
+    with pytest.raises(ValueError, match="visualization.every_n_epochs"):
+        resolve_config(tiny_config(**{"visualization.every_n_epochs": 0}))

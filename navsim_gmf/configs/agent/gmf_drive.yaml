@@ -283,6 +283,10 @@ config:
     max_epochs: 100
     warmup_epochs: 3
     min_lr: 1.0e-06
+  visualization:
+    enabled: true
+    num_samples: 1
+    every_n_epochs: 1
   anchors_path: null
   use_builtin_anchors: false
   allow_unsafe_pickle: false
