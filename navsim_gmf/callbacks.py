@@ -8,12 +8,15 @@ pillars, BEV map, anchors, modes, plan, ground truth) at the end of every valida
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Union
 
 import pytorch_lightning as pl
 import torch
+
+# Re-exported: the config lives in a Lightning-free module so that importing the agent's config
+# (navsim_gmf.config, the model) does not pay for importing pytorch_lightning.
+from navsim_gmf.callback_config import VisualizationConfig  # noqa: F401
 
 
 class LossComponentsLogger(pl.Callback):
@@ -49,24 +52,6 @@ def _batch_size(batch: Any) -> int:
         if isinstance(value, torch.Tensor):
             return int(value.shape[0])
     return 1
-
-
-@dataclass
-class VisualizationConfig:
-    """The validation pictures the agent's training callbacks draw (:class:`VisualizationCallback`)."""
-
-    # Draw validation samples at the end of validation epochs (rank 0 only, beside the logger's files),
-    # as NAVSIM's TransFuser agent does with its own callback. false: no pictures, no matplotlib work.
-    enabled: bool = True
-    # Samples drawn per validation epoch (the first ones of the first validation batch).
-    num_samples: int = 1
-    # Draw only when current_epoch % every_n_epochs == 0.
-    every_n_epochs: int = 1
-
-    def __post_init__(self) -> None:
-        for name in ("num_samples", "every_n_epochs"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"visualization.{name} must be >= 1, got {getattr(self, name)}")
 
 
 VISUALIZATION_FOLDER = "visualizations"

@@ -17,7 +17,7 @@ from typing import Any, List, Mapping, Optional, Union
 
 from omegaconf import DictConfig, OmegaConf
 
-from navsim_gmf.callbacks import VisualizationConfig
+from navsim_gmf.callback_config import VisualizationConfig
 from navsim_gmf.features.builders import FeatureConfig
 from navsim_gmf.features.targets import TargetConfig
 from navsim_gmf.losses import LossConfig

@@ -10,6 +10,8 @@ from __future__ import annotations
 import copy
 from typing import Any, Dict
 
+from navsim_gmf.config import RESNET_OUTPUT_STRIDE
+
 # 1 m LiDAR cells over +-32 m -> 64 x 64 grid -> 2 x 2 tokens after the ResNet's stride 32.
 SMALL_LIDAR_RESOLUTION_M = 1.0
 SMALL_TOKEN_GRID = 2
@@ -20,8 +22,7 @@ SMALL_ARCHITECTURE = "resnet18"  # same stage widths as ResNet-34, half the bloc
 # TransFuser's GPT pools every stage to the stride-32 grid of its inputs (8 x 32 camera, 8 x 8 LiDAR
 # tokens at 256 x 1024 / 256 x 256); the same rule at the small inputs. Pooling a 2 x 8 map up to
 # 8 x 32 tokens would only repeat cells and make `sa` 16x more tokens than its inputs hold.
-BACKBONE_STRIDE = 32
-SMALL_SA_IMAGE_TOKENS = (SMALL_IMAGE_SIZE[0] // BACKBONE_STRIDE, SMALL_IMAGE_SIZE[1] // BACKBONE_STRIDE)
+SMALL_SA_IMAGE_TOKENS = (SMALL_IMAGE_SIZE[0] // RESNET_OUTPUT_STRIDE, SMALL_IMAGE_SIZE[1] // RESNET_OUTPUT_STRIDE)
 SMALL_SA_LIDAR_TOKENS = (SMALL_TOKEN_GRID, SMALL_TOKEN_GRID)
 
 SMALL_CPU: Dict[str, Any] = {
