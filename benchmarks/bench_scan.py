@@ -5,22 +5,32 @@ Prints, per size typical of the model (B = scan directions x batch):
   (fwd+bwd) / fwd   forward + backward (dense upstream gradient) over forward (target <= 3)
   ref loop          the Python reference loop, forward only, on a shorter sequence, as a ratio
                     to the backend's forward on that same shorter tensor
+Then, for issue 12's shapes (B=2, D=128, L = 1024 / 4096 / 16384), numba only, medians of
+interleaved runs after a warm-up:
+  bwd kernel / fwd kernel       the two numba kernels on preallocated arrays (target <= 2.5)
+  autograd (fwd+bwd) / fwd      diagonal_scan forward + torch.autograd.grad over the forward
+                                alone, allocations included (target <= 4)
 
 Usage: PYTHONPATH=. python benchmarks/bench_scan.py [--repeats N] [--backends numba,torch]
                                                     [--threads N] [--clock wall|cpu]
+                                                    [--ratio-repeats N] [--ratios-only]
 On a shared machine, ``--threads 1 --clock cpu`` gives the most stable ratios.
-Runs in well under a minute on 2 cores. Times are the minimum over repeats (the machine is shared;
-the minimum is the least noisy estimate of the cost itself).
+Runs in well under a minute on 2 cores. Times in the first table are the minimum over repeats
+(the machine is shared; the minimum is the least noisy estimate of the cost itself); the issue-12
+ratios use medians, each pair of timings interleaved so that load changes hit both alike.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import statistics
 import time
-from typing import Callable, List, Tuple
+from typing import Callable, Dict, List, Tuple
 
 import torch
 
+from navsim_gmf.ops import scan as scan_module
 from navsim_gmf.ops.scan import diagonal_scan, diagonal_scan_ref, numba_available, scan_backend
 
 # (B, L, D): B = directions x batch as the fusion blocks stack them.
@@ -30,6 +40,11 @@ REF_LENGTH = 512
 DEFAULT_REPEATS = 10
 # Gates of a trained SSM sit mostly in (0.5, 1): exp(delta * A) with small delta.
 GATE_LOW, GATE_HIGH = 0.5, 1.0
+# Issue 12: backward-over-forward ratios at B=2 (e.g. two scan directions), D=128 channels.
+RATIO_SIZES: List[Tuple[int, int, int]] = [(2, 1024, 128), (2, 4096, 128), (2, 16384, 128)]
+DEFAULT_RATIO_REPEATS = 21
+BWD_KERNEL_TARGET = 2.5
+AUTOGRAD_TARGET = 4.0
 
 
 # Clock used by best_time: wall time by default; "cpu" (process CPU time, page faults included)
@@ -47,6 +62,22 @@ def best_time(fn: Callable[[], object], repeats: int) -> float:
         fn()
         best = min(best, _clock() - start)
     return best
+
+
+def median_times(fns: Dict[str, Callable[[], object]], repeats: int) -> Dict[str, float]:
+    """Median time of each function over ``repeats`` rounds, in seconds. Two warm-up calls each;
+    within a round the functions run one after the other, so that a change of machine load
+    during the measurement affects all of them alike."""
+    for fn in fns.values():
+        fn()
+        fn()
+    samples: Dict[str, List[float]] = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            start = _clock()
+            fn()
+            samples[name].append(_clock() - start)
+    return {name: statistics.median(times) for name, times in samples.items()}
 
 
 def make_inputs(batch: int, length: int, width: int, generator: torch.Generator):
@@ -83,6 +114,45 @@ def bench_size(size: Tuple[int, int, int], backends: List[str], repeats: int) ->
         )
 
 
+def bench_ratios(size: Tuple[int, int, int], repeats: int) -> None:
+    """Issue 12's two ratios for the numba backend at one size (float32)."""
+    batch, length, width = size
+    kernels = scan_module._numba_kernels()
+    generator = torch.Generator().manual_seed(0)
+    gates, inputs, grad_out = make_inputs(batch, length, width, generator)
+    # Kernels alone, on preallocated arrays: no allocation, no autograd, no Python wrapper.
+    a, u, g = gates.numpy(), inputs.numpy(), grad_out.numpy()
+    h, grad_u, grad_a = (torch.empty_like(inputs).numpy() for _ in range(3))
+    tiny = scan_module._as_numpy_scalar(scan_module.FLUSH_TINY_FLOAT32, gates)
+    block = kernels.channel_block(batch, width)
+    gates_leaf = gates.clone().requires_grad_(True)
+    inputs_leaf = inputs.clone().requires_grad_(True)
+
+    def forward_backward():
+        out = diagonal_scan(gates_leaf, inputs_leaf)
+        return torch.autograd.grad(out, (gates_leaf, inputs_leaf), grad_out)
+
+    with scan_backend("numba"):
+        kernel = median_times(
+            {
+                "fwd": lambda: kernels.scan_forward(a, u, h, tiny, block),
+                "bwd": lambda: kernels.scan_backward(a, h, g, grad_u, grad_a, tiny, block),
+            },
+            repeats,
+        )
+        autograd = median_times(
+            {"fwd": lambda: diagonal_scan(gates, inputs), "fwd+bwd": forward_backward}, repeats
+        )
+    kernel_ratio = kernel["bwd"] / kernel["fwd"]
+    autograd_ratio = autograd["fwd+bwd"] / autograd["fwd"]
+    print(
+        f"  B={batch} L={length:5d} D={width}: kernels fwd {kernel['fwd'] * 1e3:6.3f} ms, "
+        f"bwd {kernel['bwd'] * 1e3:6.3f} ms, bwd/fwd {kernel_ratio:5.2f} (target <= {BWD_KERNEL_TARGET}) | "
+        f"autograd fwd {autograd['fwd'] * 1e3:6.3f} ms, fwd+bwd {autograd['fwd+bwd'] * 1e3:6.3f} ms, "
+        f"(fwd+bwd)/fwd {autograd_ratio:5.2f} (target <= {AUTOGRAD_TARGET})"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=DEFAULT_REPEATS)
@@ -91,6 +161,8 @@ def main() -> None:
     parser.add_argument("--backends", default="numba" if numba_available() else "torch")
     parser.add_argument("--threads", type=int, default=0, help="torch and numba threads (0: leave)")
     parser.add_argument("--clock", choices=sorted(CLOCKS), default="wall")
+    parser.add_argument("--ratio-repeats", type=int, default=DEFAULT_RATIO_REPEATS)
+    parser.add_argument("--ratios-only", action="store_true", help="only the issue-12 ratios")
     args = parser.parse_args()
     global _clock
     _clock = CLOCKS[args.clock]
@@ -111,9 +183,22 @@ def main() -> None:
         threads += f", numba threads {numba.get_num_threads()}"
         if "numba" in backends:
             threads += f" ({numba.threading_layer()} layer)"
-    print(f"diagonal_scan benchmark, float32, CPU; {threads}; min {args.clock} time of {args.repeats} runs")
-    for size in SIZES:
-        bench_size(size, backends, args.repeats)
+    if not args.ratios_only:
+        print(f"diagonal_scan benchmark, float32, CPU; {threads}; min {args.clock} time of {args.repeats} runs")
+        for size in SIZES:
+            bench_size(size, backends, args.repeats)
+    if not numba_available():
+        print("issue-12 ratios: skipped (numba not available)")
+        return
+    # On a shared machine a busy core makes every 2-thread parallel region wait for a time slice
+    # (seen here as times stuck near multiples of ~8 ms): the load average says when to distrust.
+    load = " / ".join(f"{value:.1f}" for value in os.getloadavg())
+    print(
+        f"issue-12 ratios, numba, float32; {threads}; median {args.clock} time of "
+        f"{args.ratio_repeats} interleaved runs; load average {load} on {os.cpu_count()} CPUs"
+    )
+    for size in RATIO_SIZES:
+        bench_ratios(size, args.ratio_repeats)
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ Works with NAVSIM v1.1 (``AbstractAgent(requires_scene)``) and v2.x
 from __future__ import annotations
 
 import logging
+import math
 from typing import Any, Dict, List, Mapping, Optional, Union
 
 import numpy as np
@@ -15,8 +16,9 @@ import torch
 
 from navsim_gmf import navsim_api
 from navsim_gmf.callbacks import LossComponentsLogger, VisualizationCallback
-from navsim_gmf.checkpoint import load_checkpoint
-from navsim_gmf.config import GMFDriveConfig, resolve_config
+from navsim_gmf.checkpoint import load_checkpoint, warm_start
+from navsim_gmf.config import PLAN_FAILURE_RAISE, GMFDriveConfig, resolve_config
+from navsim_gmf.errors import UserInputError
 from navsim_gmf.features.builders import GMFFeatureBuilder, GMFTargetBuilder
 from navsim_gmf.losses import compute_losses
 from navsim_gmf.model.gmf_drive import GMFDriveModel
@@ -28,8 +30,12 @@ logger = logging.getLogger(__name__)
 AGENT_NAME = "gmf_drive"
 TRAJECTORY_KEY = "trajectory"
 XY_DIMS = 2
+POSE_DIMS = 3
+# NAVSIM's default trajectory sampling: 8 poses at 0.5 s.
+DEFAULT_POSE_INTERVAL_S = 0.5
 # Where the planner's anchors came from; "placeholder" ones must be replaced by a checkpoint.
 ANCHORS_FROM_FILE, ANCHORS_BUILTIN, ANCHORS_PLACEHOLDER, ANCHORS_CHECKPOINT = "file", "builtin", "placeholder", "checkpoint"
+ANCHORS_KEY = "model.planner.anchors"
 
 ANCHORS_HELP = (
     "GMF-Drive needs trajectory anchors to train: make them with\n"
@@ -40,7 +46,7 @@ ANCHORS_HELP = (
 )
 
 
-class AnchorsMissingError(RuntimeError):
+class AnchorsMissingError(UserInputError, RuntimeError):
     """Training (or planning without a checkpoint) was asked for without trajectory anchors."""
 
 
@@ -74,6 +80,17 @@ class GMFDriveAgent(navsim_api.AbstractAgent):
         anchors, self.anchors_source = self._initial_anchors()
         self.model = GMFDriveModel(self.config, torch.as_tensor(anchors))
         self.last_loss_components: Dict[str, torch.Tensor] = {}
+        # compute_trajectory calls answered with the fallback plan (plan_failure_policy="fallback").
+        self.fallback_count = 0
+        if self.config.init_from is not None:
+            self._warm_start(self.config.init_from)
+
+    def _warm_start(self, path: str) -> None:
+        exclude = [ANCHORS_KEY] if self.anchors_source in (ANCHORS_FROM_FILE, ANCHORS_BUILTIN) else []
+        report = warm_start(self, path, allow_unsafe_pickle=self.config.allow_unsafe_pickle, exclude=exclude)
+        logger.info("init_from %s: %s", path, report.summary())
+        if ANCHORS_KEY in report.loaded:
+            self.anchors_source = ANCHORS_CHECKPOINT
 
     # -- anchors -----------------------------------------------------------------------------------
     def _initial_anchors(self):
@@ -147,9 +164,26 @@ class GMFDriveAgent(navsim_api.AbstractAgent):
         return callbacks
 
     def compute_trajectory(self, agent_input: Any) -> Any:
-        """Plan for one ``AgentInput`` on the agent's device (CPU when NAVSIM scores); CPU numpy out."""
+        """Plan for one ``AgentInput`` on the agent's device (CPU when NAVSIM scores); CPU numpy out.
+
+        Never returns a non-finite pose: a missing or broken input (``ValueError`` of the builders or
+        the model's checks) or a non-finite network output goes to ``config.plan_failure_policy``.
+        """
         self._require_anchors("plan")
         self.eval()
+        try:
+            poses = self._plan(agent_input)
+        except (ValueError, NonFinitePlanError) as error:
+            if self.config.plan_failure_policy == PLAN_FAILURE_RAISE:
+                raise PlanningError(f"GMF-Drive cannot plan: {error}") from error
+            self.fallback_count += 1
+            poses = fallback_plan(agent_input, self.config.planner.num_poses, self._pose_interval_s())
+            logger.error(
+                "GMF-Drive cannot plan (%s); returning the constant-velocity fallback plan "
+                "(agent.config.plan_failure_policy=fallback; %d fallbacks so far)", error, self.fallback_count)
+        return navsim_api.make_trajectory(poses, self._trajectory_sampling)
+
+    def _plan(self, agent_input: Any) -> np.ndarray:
         device = next(self.parameters()).device
         features: Dict[str, torch.Tensor] = {}
         for builder in self.get_feature_builders():
@@ -157,7 +191,41 @@ class GMFDriveAgent(navsim_api.AbstractAgent):
         batch = {key: value.unsqueeze(0).to(device) for key, value in features.items()}
         with torch.no_grad():
             poses = self.forward(batch)[TRAJECTORY_KEY][0].float().cpu().numpy()
-        return navsim_api.make_trajectory(poses, self._trajectory_sampling)
+        if not np.isfinite(poses).all():
+            raise NonFinitePlanError(
+                f"the network returned {int((~np.isfinite(poses)).sum())} non-finite pose values from finite "
+                f"features {sorted(features)}"
+            )
+        return poses
+
+    def _pose_interval_s(self) -> float:
+        sampling = self._trajectory_sampling
+        return float(getattr(sampling, "interval_length", DEFAULT_POSE_INTERVAL_S) if sampling else DEFAULT_POSE_INTERVAL_S)
+
+
+class PlanningError(UserInputError, RuntimeError):
+    """compute_trajectory could not give a finite plan (plan_failure_policy="raise")."""
+
+
+class NonFinitePlanError(ArithmeticError):
+    """The network returned a non-finite pose from finite features."""
+
+
+def fallback_plan(agent_input: Any, num_poses: int, interval_s: float) -> np.ndarray:
+    """(P, 3) float32: driving on at the current ego-frame velocity, heading along it; standstill when
+    the velocity is missing or non-finite."""
+    try:
+        velocity = np.asarray(agent_input.ego_statuses[-1].ego_velocity, np.float64).reshape(XY_DIMS)
+    except (AttributeError, IndexError, TypeError, ValueError):
+        velocity = np.zeros(XY_DIMS)
+    if not np.isfinite(velocity).all():
+        velocity = np.zeros(XY_DIMS)
+    times = interval_s * np.arange(1, num_poses + 1)
+    poses = np.zeros((num_poses, POSE_DIMS), np.float64)
+    poses[:, :XY_DIMS] = velocity[None] * times[:, None]
+    if np.linalg.norm(velocity) > 0:
+        poses[:, XY_DIMS] = math.atan2(velocity[1], velocity[0])
+    return poses.astype(np.float32)
 
 
 def _resolve_sampling(trajectory_sampling: Any) -> Any:

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from navsim_gmf.validation import reject_non_finite
+
 
 @dataclass
 class VisualizationConfig:
@@ -22,6 +24,7 @@ class VisualizationConfig:
     every_n_epochs: int = 1
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         for name in ("num_samples", "every_n_epochs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"visualization.{name} must be >= 1, got {getattr(self, name)}")

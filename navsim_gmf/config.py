@@ -25,10 +25,14 @@ from navsim_gmf.model.backbone import BackboneConfig
 from navsim_gmf.model.heads import AgentHeadConfig, BEVSemanticHeadConfig, PerceptionNeckConfig
 from navsim_gmf.model.planner.decoder import PlannerConfig
 from navsim_gmf.optim import OptimizerConfig
+from navsim_gmf.validation import reject_non_finite
 
 # Channels of the ResNet-18/34 LiDAR branch's last stage, which the perception neck tokenises
 # (unless backbone.stage_channels narrows it).
 RESNET34_LAST_STAGE_CHANNELS = 512
+# compute_trajectory's answers to an input or output it cannot plan with (GMFDriveConfig.plan_failure_policy).
+PLAN_FAILURE_FALLBACK, PLAN_FAILURE_RAISE = "fallback", "raise"
+PLAN_FAILURE_POLICIES = (PLAN_FAILURE_FALLBACK, PLAN_FAILURE_RAISE)
 # Total downsampling of a ResNet's last stage: the LiDAR grid / 32 gives the neck's BEV tokens.
 RESNET_OUTPUT_STRIDE = 32
 
@@ -59,11 +63,23 @@ class GMFDriveConfig:
     # Use the small built-in kinematic anchor set instead of a file: for tests and the synthetic
     # demo only (it does not match NAVSIM's trajectory distribution).
     use_builtin_anchors: bool = False
+    # What compute_trajectory does when it cannot give a finite plan (a sensor missing, a feature
+    # or the network's output non-finite): "fallback" logs an ERROR naming the problem and returns
+    # the constant-velocity plan of the ego status (standstill if that is unusable); "raise" raises
+    # PlanningError. "fallback" is the default because NAVSIM's submission script silently drops a
+    # token whose agent raised, which leaves the leaderboard submission incomplete.
+    plan_failure_policy: str = "fallback"
+    # Warm start: a checkpoint with our keys (e.g. DiffusionDrive's, converted by `navsim-gmf
+    # import-checkpoint`) whose tensors are loaded wherever name and shape match, before training.
+    # The loaded / skipped / new counts are logged; nothing matching is an error. Anchors from
+    # anchors_path or use_builtin_anchors take precedence over the file's.
+    init_from: Optional[str] = None
     # Allow checkpoints that hold pickled Python objects (runs their code on load: only for files
     # you trust). Lightning .ckpt files of this agent load without it.
     allow_unsafe_pickle: bool = False
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         problems: List[str] = []
 
         def agree(a_name: str, a: Any, b_name: str, b: Any) -> None:
@@ -92,6 +108,8 @@ class GMFDriveConfig:
         agree("neck.num_agents", self.neck.num_agents, "targets.max_agents", self.targets.max_agents)
         agree("bev_head.output_height", self.bev_head.output_height, "targets.bev_height", self.targets.bev_height)
         agree("bev_head.output_width", self.bev_head.output_width, "targets.bev_width", self.targets.bev_width)
+        if self.plan_failure_policy not in PLAN_FAILURE_POLICIES:
+            problems.append(f"plan_failure_policy must be one of {PLAN_FAILURE_POLICIES}, got {self.plan_failure_policy!r}")
         if self.anchors_path is not None and self.use_builtin_anchors:
             problems.append("set either anchors_path or use_builtin_anchors, not both")
         if problems:

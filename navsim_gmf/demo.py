@@ -16,6 +16,7 @@ import argparse
 import json
 import math
 import multiprocessing
+import shutil
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -24,6 +25,10 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
+
+from navsim_gmf.atomic import atomic_directory, prepare_output_folder
+from navsim_gmf.tools.threads import set_threads
+from navsim_gmf.validation import reject_non_finite
 
 EXIT_OK = 0
 VARIANT_GMF, VARIANT_SA = "gmf", "sa"
@@ -46,20 +51,29 @@ DRIVABLE_LAYERS = ("LANE", "LANE_CONNECTOR", "INTERSECTION")
 DRIVABLE_QUERY_RADIUS_M = 80.0
 BOX_X, BOX_Y, BOX_LENGTH, BOX_WIDTH, BOX_HEADING = 0, 1, 3, 4, 6
 RESULTS_FILE, METRICS_JSON, METRICS_MD, LOSS_PNG = "train_result.pt", "metrics.json", "metrics.md", "loss_curves.png"
+DATA_FOLDER, CACHE_FOLDER, REPORT_FOLDER, ANCHORS_FILE = "data", "cache", "report", "anchors.npy"
 PROGRESS_INTERVAL_S = 1.0
+# Loss summaries: means over the first and last fifth of a run, at most this many steps each.
+LOSS_WINDOW_STEPS = 20
+FIRST_SUFFIX, LAST_SUFFIX = "_first", "_last"
+# The per-layer regression L1 the losses log (losses.trajectory_loss).
+REG_LOSS_PREFIX = "trajectory_reg_layer"
 
 
 @dataclass
 class DemoConfig:
     """Sizes and budgets of one demo run (``--quick`` shrinks all of them)."""
 
-    out: str = "navsim_gmf_demo"  # output folder (data/, cache/, report/)
+    out: str = "navsim_gmf_demo"  # output folder (data/, cache/, report/); must be empty unless overwrite
+    # Empty a non-empty `out` first (otherwise the demo refuses to mix its files with an earlier run's).
+    overwrite: bool = False
     seed: int = 0
     # Training budget of each model in optimiser steps: the same for every variant, and the same on
     # every machine (a wall-clock budget made the result depend on the machine's speed).
     steps: int = 1000
-    # Safety cap (minutes) per model: a slow machine stops early, and the report says so.
-    max_minutes: float = 11.0
+    # Optional safety cap (minutes) per model; None (default) always trains the whole step budget, so
+    # the result does not depend on the machine or its load. A capped run says so in the report.
+    max_minutes: Optional[float] = None
     # Synthetic world: logs x 2 Hz frames. Scenes are cut every `scene_stride` frames (1 = every frame
     # is a current frame once), so 16 logs x 40 frames give 16 x 27 = 432 training samples.
     train_logs: int = 16
@@ -88,14 +102,15 @@ class DemoConfig:
     variants: Tuple[str, ...] = (VARIANT_GMF, VARIANT_SA)
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         for name in ("steps", "train_logs", "heldout_logs", "frames_per_log", "scene_stride", "held_out_stride",
                      "batch_size", "num_modes", "threads"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"DemoConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.frames_per_log < 14:
             raise ValueError(f"DemoConfig.frames_per_log must be >= 14 (4 history + 10 future), got {self.frames_per_log}")
-        if not self.max_minutes > 0:
-            raise ValueError(f"DemoConfig.max_minutes must be > 0, got {self.max_minutes}")
+        if self.max_minutes is not None and not self.max_minutes > 0:
+            raise ValueError(f"DemoConfig.max_minutes must be > 0 (or None for no cap), got {self.max_minutes}")
         if self.num_pictures < 0:
             raise ValueError("DemoConfig.num_pictures must be >= 0")
         if not self.lr > 0:
@@ -282,16 +297,6 @@ def batch_of(samples: Dict[str, Any], indices: Sequence[int]) -> Tuple[Dict[str,
 # --------------------------------------------------------------------------------------------------
 # Training (one process per variant)
 # --------------------------------------------------------------------------------------------------
-def set_threads(threads: int) -> None:
-    torch.set_num_threads(int(threads))
-    try:
-        import numba
-
-        numba.set_num_threads(min(int(threads), numba.config.NUMBA_NUM_THREADS))
-    except ImportError:  # the pillar and scan code fall back to numpy / torch
-        pass
-
-
 def train_variant(job: Dict[str, Any]) -> Dict[str, Any]:
     """Train one variant on the cached training samples; writes and returns its result dict.
 
@@ -305,7 +310,7 @@ def train_variant(job: Dict[str, Any]) -> Dict[str, Any]:
 
     set_threads(job["threads"])
     torch.manual_seed(job["seed"])
-    samples = torch.load(job["cache"], weights_only=False)
+    samples = torch.load(job["cache"], weights_only=True)
     agent = GMFDriveAgent(job["overrides"])
     agent.train()
     optimizers = agent.get_optimizers()
@@ -320,7 +325,8 @@ def train_variant(job: Dict[str, Any]) -> Dict[str, Any]:
                     position=int(job.get("position", 0)), file=sys.stdout, mininterval=PROGRESS_INTERVAL_S,
                     dynamic_ncols=True)
     step = 0
-    while step < max_steps and time.perf_counter() - start < job["seconds"]:
+    seconds = math.inf if job["seconds"] is None else job["seconds"]
+    while step < max_steps and time.perf_counter() - start < seconds:
         if len(order) < job["batch_size"]:
             order.extend(rng.permutation(num_samples).tolist())
         indices, order = order[:job["batch_size"]], order[job["batch_size"]:]
@@ -340,11 +346,13 @@ def train_variant(job: Dict[str, Any]) -> Dict[str, Any]:
         progress.update(1)
         progress.set_postfix(loss=f"{history['loss'][-1]:.1f}")
     progress.close()
+    elapsed = time.perf_counter() - start
+    print(f"[demo] {job['variant']}: {step} steps in {elapsed:.0f} s ({step / max(elapsed, 1e-9):.2f} steps/s)", flush=True)
     if step < max_steps:
         print(f"[demo] {job['variant']}: stopped by the {job['seconds'] / 60:g}-minute safety cap after {step} of "
               f"{max_steps} steps (a slow or busy machine); the report marks it", flush=True)
     result = {"variant": job["variant"], "overrides": job["overrides"], "state_dict": agent.state_dict(),
-              "history": history, "steps": step, "steps_budget": max_steps, "seconds": time.perf_counter() - start,
+              "history": history, "steps": step, "steps_budget": max_steps, "seconds": elapsed,
               "samples_seen": step * int(job["batch_size"])}
     torch.save(result, job["out"])
     return result
@@ -365,7 +373,7 @@ def _train_all(jobs: List[Dict[str, Any]], parallel: bool) -> Dict[str, Dict[str
     else:
         for job in jobs:
             train_variant(job)
-    return {job["variant"]: torch.load(job["out"], weights_only=False) for job in jobs}
+    return {job["variant"]: torch.load(job["out"], weights_only=True) for job in jobs}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -451,6 +459,15 @@ def predict(agent: Any, samples: Dict[str, Any], batch_size: int) -> Dict[str, n
     return {key: np.concatenate(values) for key, values in outputs.items()}
 
 
+def first_and_last(history: Dict[str, List[float]], name: str) -> Dict[str, float]:
+    """Means of a logged quantity over the first and the last fifth of the run (at most 20 steps each)."""
+    values = history.get(name, [])
+    window = max(1, min(len(values) // 5, LOSS_WINDOW_STEPS))
+    first = float(np.mean(values[:window])) if values else float("nan")
+    last = float(np.mean(values[-window:])) if values else float("nan")
+    return {name + FIRST_SUFFIX: first, name + LAST_SUFFIX: last}
+
+
 def held_out_loss(agent: Any, samples: Dict[str, Any], batch_size: int) -> float:
     agent.eval()
     total, count = 0.0, 0
@@ -477,7 +494,18 @@ def format_table(rows: Dict[str, Dict[str, float]]) -> str:
 # The whole run
 # --------------------------------------------------------------------------------------------------
 def run_demo(config: DemoConfig) -> Dict[str, Any]:
-    """Runs the demo and returns the metrics dict also written to ``<out>/report/metrics.json``."""
+    """Runs the demo and returns the metrics dict also written to ``<out>/report/metrics.json``.
+
+    ``out`` must be empty (``overwrite`` empties it). The report is built in a temporary folder that
+    becomes ``<out>/report`` only when the run has finished: an interrupted run leaves no report.
+    """
+    out = prepare_output_folder(config.out, config.overwrite, "navsim-gmf demo")
+    final_report = out / REPORT_FOLDER
+    with atomic_directory(final_report) as staging:
+        return _run_demo(config, out, staging, final_report)
+
+
+def _run_demo(config: DemoConfig, out: Path, report: Path, final_report: Path) -> Dict[str, Any]:
     from navsim_gmf.agent import GMFDriveAgent
     from navsim_gmf.config import resolve_config
     from navsim_gmf.model.planner.anchors import compute_anchors, save_anchors
@@ -486,9 +514,8 @@ def run_demo(config: DemoConfig) -> Dict[str, Any]:
     wall_start = time.perf_counter()
     timings: Dict[str, float] = {}
     set_threads(config.threads)
-    out = Path(config.out)
-    data, cache, report = out / "data", out / "cache", out / "report"
-    for folder in (data, cache, report):
+    data, cache = out / DATA_FOLDER, out / CACHE_FOLDER
+    for folder in (data, cache):
         folder.mkdir(parents=True, exist_ok=True)
 
     print(f"[demo] generating {config.train_logs} training + {config.heldout_logs} held-out logs "
@@ -503,7 +530,7 @@ def run_demo(config: DemoConfig) -> Dict[str, Any]:
                                  for split in train_splits])
     heldout = build_samples(data, HELDOUT_SPLIT, config.held_out_stride, base_config, True, "features (held-out)")
     anchors = compute_anchors(train["targets"]["trajectory"].numpy(), num_modes=config.num_modes, seed=config.seed)
-    anchors_path = report / "anchors.npy"
+    anchors_path = cache / ANCHORS_FILE  # the training input; copied into the report at the end
     save_anchors(anchors_path, anchors)
     train_cache = cache / "train_samples.pt"
     torch.save(train, train_cache)
@@ -515,10 +542,12 @@ def run_demo(config: DemoConfig) -> Dict[str, Any]:
     for position, variant in enumerate(config.variants):
         jobs.append({"variant": variant, "overrides": agent_overrides(config, variant, str(anchors_path.resolve())),
                      "cache": str(train_cache), "out": str(cache / f"{variant}_{RESULTS_FILE}"), "seed": config.seed,
-                     "batch_size": config.batch_size, "steps": config.steps, "seconds": 60.0 * config.max_minutes,
+                     "batch_size": config.batch_size, "steps": config.steps,
+                     "seconds": None if config.max_minutes is None else 60.0 * config.max_minutes,
                      "threads": config.threads, "position": position})
+    cap = "no time cap" if config.max_minutes is None else f"safety cap {config.max_minutes:g} min"
     print(f"[demo] training {', '.join(config.variants)} for {config.steps} steps each (batch {config.batch_size}, "
-          f"safety cap {config.max_minutes:g} min)" + (" in parallel" if config.parallel and len(jobs) > 1 else ""))
+          f"{cap})" + (" in parallel" if config.parallel and len(jobs) > 1 else ""))
     stage = time.perf_counter()
     results = _train_all(jobs, config.parallel)
     timings["train_s"] = time.perf_counter() - stage
@@ -533,23 +562,23 @@ def run_demo(config: DemoConfig) -> Dict[str, Any]:
         result = results[variant]
         agent = GMFDriveAgent(result["overrides"])
         agent.load_state_dict(result["state_dict"])
-        checkpoint = report / f"{variant}.pt"
-        torch.save(agent.state_dict(), checkpoint)
+        checkpoint = final_report / f"{variant}.pt"
+        torch.save(agent.state_dict(), report / checkpoint.name)
         (report / f"{variant}.config.json").write_text(json.dumps(result["overrides"], indent=1))
         predictions[variant] = predict(agent, heldout, config.batch_size)
         rows[RUN_NAMES[variant]] = trajectory_metrics(predictions[variant]["trajectory"].astype(np.float64), ground_truth,
                                                       heldout["eval"])
-        history = result["history"]["loss"]
-        window = max(1, min(len(history) // 5, 20))
         training[variant] = {
             "steps": result["steps"], "steps_budget": result["steps_budget"], "seconds": result["seconds"],
+            "steps_per_s": result["steps"] / max(result["seconds"], 1e-9),
             "samples_seen": result["samples_seen"],
             "epochs": result["samples_seen"] / len(train["tokens"]),
-            "loss_first": float(np.mean(history[:window])) if history else float("nan"),
-            "loss_last": float(np.mean(history[-window:])) if history else float("nan"),
+            **first_and_last(result["history"], "loss"),
             "heldout_loss": held_out_loss(agent, heldout, config.batch_size),
             "checkpoint": str(checkpoint),
         }
+        for name in sorted(key for key in result["history"] if key.startswith(REG_LOSS_PREFIX)):
+            training[variant].update(first_and_last(result["history"], name))
     constant_velocity = constant_velocity_trajectories(heldout["features"]["status_feature"], num_poses)
     rows[CV_NAME] = trajectory_metrics(constant_velocity, ground_truth, heldout["eval"])
     rows[EXPERT_NAME] = trajectory_metrics(ground_truth, ground_truth, heldout["eval"])
@@ -564,15 +593,19 @@ def run_demo(config: DemoConfig) -> Dict[str, Any]:
 
     metrics = {"methods": rows, "training": training, "timings": timings, "config": asdict(config),
                "num_train_samples": len(train["tokens"]), "num_heldout_samples": len(heldout["tokens"]),
-               "pictures": [str(p) for p in pictures], "anchors": str(anchors_path)}
+               "pictures": [str(final_report / p.name) for p in pictures], "anchors": str(final_report / ANCHORS_FILE)}
+    shutil.copyfile(anchors_path, report / ANCHORS_FILE)
     (report / METRICS_JSON).write_text(json.dumps(metrics, indent=1, default=str))
     table = format_table(rows)
-    training_lines = ["| model | steps | epochs | train loss first -> last | held-out loss |", "|---|---:|---:|---|---:|"]
+    training_lines = ["| model | steps | steps/s | epochs | train loss first -> last | regression L1 per layer, "
+                      "first -> last | held-out loss |", "|---|---:|---:|---:|---|---|---:|"]
     for variant, info in training.items():
         steps = f"{info['steps']}" + ("" if info["steps"] == info["steps_budget"] else
                                        f" of {info['steps_budget']} (stopped by the time cap)")
-        training_lines.append(f"| {RUN_NAMES[variant]} | {steps} | {info['epochs']:.1f} | "
-                              f"{info['loss_first']:.1f} -> {info['loss_last']:.1f} | {info['heldout_loss']:.1f} |")
+        layers = sorted(key[:-len(FIRST_SUFFIX)] for key in info if key.startswith(REG_LOSS_PREFIX) and key.endswith(FIRST_SUFFIX))
+        regression = "; ".join(f"{info[name + FIRST_SUFFIX]:.2f} -> {info[name + LAST_SUFFIX]:.2f}" for name in layers)
+        training_lines.append(f"| {RUN_NAMES[variant]} | {steps} | {info['steps_per_s']:.2f} | {info['epochs']:.1f} | "
+                              f"{info['loss_first']:.1f} -> {info['loss_last']:.1f} | {regression} | {info['heldout_loss']:.1f} |")
     (report / METRICS_MD).write_text(
         f"# navsim-gmf demo\n\n{len(train['tokens'])} training / {len(heldout['tokens'])} held-out synthetic scenes, "
         f"seed {config.seed}, {config.steps} CPU training steps of batch {config.batch_size} per model.\n\n{table}\n\n"
@@ -583,7 +616,7 @@ def run_demo(config: DemoConfig) -> Dict[str, Any]:
     print(table)
     print()
     print("\n".join(training_lines))
-    print(f"\n[demo] report in {report} ({timings['total_s']:.0f} s)")
+    print(f"\n[demo] report in {final_report} ({timings['total_s']:.0f} s)")
     return metrics
 
 
@@ -618,7 +651,7 @@ def demo_main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--out", default=defaults.out, help="output folder (data/, cache/, report/)")
     parser.add_argument("--steps", type=int, default=None, help=f"training steps per model (default {defaults.steps})")
     parser.add_argument("--max-minutes", type=float, default=None,
-                        help=f"safety cap on each model's training minutes (default {defaults.max_minutes:g})")
+                        help="optional cap on each model's training minutes (default: none, the whole step budget)")
     parser.add_argument("--seed", type=int, default=defaults.seed)
     parser.add_argument("--lr", type=float, default=None, help=f"AdamW learning rate (default {defaults.lr:g})")
     parser.add_argument("--batch-size", type=int, default=None, help=f"training batch (default {defaults.batch_size})")
@@ -628,9 +661,11 @@ def demo_main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--sequential", action="store_true", help="train the variants one after the other")
     parser.add_argument("--variants", default=",".join(defaults.variants), help="comma-separated: gmf,sa")
     parser.add_argument("--quick", action="store_true", help="tiny run (1-2 minutes) for tests and smoke checks")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="empty a non-empty --out folder first (default: refuse to mix two runs)")
     args = parser.parse_args(argv)
     values: Dict[str, Any] = dict(QUICK_OVERRIDES) if args.quick else {}
-    values.update(out=args.out, seed=args.seed, threads=args.threads, parallel=not args.sequential,
+    values.update(out=args.out, overwrite=args.overwrite, seed=args.seed, threads=args.threads, parallel=not args.sequential,
                   variants=tuple(v.strip() for v in args.variants.split(",") if v.strip()))
     for name in ("steps", "max_minutes", "train_logs", "heldout_logs", "lr", "batch_size"):
         if getattr(args, name) is not None:

@@ -21,8 +21,15 @@ import torch
 import torch.nn.functional as F
 from scipy.optimize import linear_sum_assignment
 
+from navsim_gmf.validation import reject_non_finite
+
 XY_DIMS = 2
 AGENT_XY = slice(0, 2)
+# Focal-loss reduction over the (B, K) mode logits: "mean" over batch and modes (DiffusionDrive), or
+# "sum_modes": summed over the K modes and averaged over the batch, i.e. normalised by the number of
+# positives as RetinaNet does (K times stronger; an ablation).
+CLS_REDUCTION_MEAN, CLS_REDUCTION_SUM_MODES = "mean", "sum_modes"
+CLS_REDUCTIONS = (CLS_REDUCTION_MEAN, CLS_REDUCTION_SUM_MODES)
 # At least one ground-truth agent in the normaliser, so an empty scene gives a zero box loss.
 MIN_AGENT_NORMALISER = 1.0
 
@@ -45,14 +52,21 @@ class LossConfig:
     # Focal loss parameters (RetinaNet's / DiffusionDrive's).
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
+    # Reduction of the focal loss: one of CLS_REDUCTIONS.
+    trajectory_cls_reduction: str = CLS_REDUCTION_MEAN
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         for name in ("trajectory_cls_weight", "trajectory_reg_weight", "trajectory_weight", "agent_class_weight",
                      "agent_box_weight", "bev_semantic_weight", "focal_gamma"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 <= self.focal_alpha <= 1.0:
             raise ValueError(f"focal_alpha must be in [0, 1], got {self.focal_alpha}")
+        if self.trajectory_cls_reduction not in CLS_REDUCTIONS:
+            raise ValueError(
+                f"trajectory_cls_reduction must be one of {CLS_REDUCTIONS}, got {self.trajectory_cls_reduction!r}"
+            )
 
 
 def _require(mapping: Mapping[str, torch.Tensor], key: str, where: str) -> torch.Tensor:
@@ -93,10 +107,9 @@ def trajectory_loss(
 ) -> Dict[str, torch.Tensor]:
     """Winner-takes-all loss per cascade layer.
 
-    Focal loss is summed over modes and averaged over the batch (one positive per sample, so this is
-    the usual normalisation by the number of positives); L1 is averaged over waypoints, the 3 pose
-    dims and the batch. Returns per-layer terms and their weighted sum ``"trajectory"`` (before
-    ``trajectory_weight``).
+    Focal loss is averaged over batch and modes (DiffusionDrive; ``trajectory_cls_reduction``); L1 is
+    averaged over waypoints, the 3 pose dims and the batch. Returns per-layer terms and their weighted
+    sum ``"trajectory"`` (before ``trajectory_weight``).
     """
     batch, num_layers, num_modes = mode_logits.shape
     positive = nearest_anchor(anchors, gt_trajectory[..., :XY_DIMS])
@@ -106,7 +119,7 @@ def trajectory_loss(
     total = mode_logits.new_zeros((), dtype=torch.float32)
     for layer in range(num_layers):
         focal = sigmoid_focal_loss(mode_logits[:, layer], onehot, config.focal_alpha, config.focal_gamma)
-        cls = focal.sum(-1).mean()
+        cls = focal.mean() if config.trajectory_cls_reduction == CLS_REDUCTION_MEAN else focal.sum(-1).mean()
         chosen = mode_trajectories[batch_index, layer, positive]
         reg = F.l1_loss(chosen.float(), gt_trajectory.float())
         out[f"trajectory_cls_layer{layer}"] = cls

@@ -8,6 +8,8 @@ from typing import Dict, Iterable, List
 
 import torch
 
+from navsim_gmf.validation import reject_non_finite
+
 SCHEDULES = ("step", "cosine", "constant")
 
 
@@ -30,6 +32,7 @@ class OptimizerConfig:
     min_lr: float = 1e-6  # cosine only: DiffusionDrive decays to 1e-6
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         if self.schedule not in SCHEDULES:
             raise ValueError(f"optimizer.schedule must be one of {SCHEDULES}, got {self.schedule!r}")
         if self.lr <= 0:
@@ -41,8 +44,10 @@ class OptimizerConfig:
 
 
 def _cosine_factor(config: OptimizerConfig, epoch: int) -> float:
+    # DiffusionDrive's WarmupCosLR: lr (e + 1) / warmup for the first epochs, so the last warm-up
+    # epoch already runs at the peak.
     if epoch < config.warmup_epochs:
-        return (epoch + 1) / (config.warmup_epochs + 1)
+        return (epoch + 1) / config.warmup_epochs
     progress = min(1.0, (epoch - config.warmup_epochs) / max(1, config.max_epochs - config.warmup_epochs))
     floor = config.min_lr / config.lr
     return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))

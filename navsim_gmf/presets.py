@@ -42,7 +42,7 @@ SMALL_CPU: Dict[str, Any] = {
         "d_model": SMALL_D_MODEL, "d_ffn": SMALL_D_FFN, "num_heads": 4, "num_layers": 1,
     },
     "agent_head": {"d_model": SMALL_D_MODEL, "d_ffn": SMALL_D_FFN},
-    "planner": {"d_model": SMALL_D_MODEL, "d_ffn": SMALL_D_FFN, "num_heads": 4, "sampling_heads": 4},
+    "planner": {"d_model": SMALL_D_MODEL, "d_ffn": SMALL_D_FFN, "num_heads": 4},
 }
 
 PRESETS: Dict[str, Dict[str, Any]] = {"small_cpu": SMALL_CPU}

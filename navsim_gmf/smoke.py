@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
 from navsim_gmf.presets import preset
+from navsim_gmf.validation import reject_non_finite
 
 EXIT_OK, EXIT_FAILED = 0, 1
 
@@ -98,6 +99,7 @@ class SmokeConfig:
     extra_agent_overrides: List[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         if self.num_logs < 2:
             raise ValueError(f"SmokeConfig.num_logs must be >= 2 (train and val logs), got {self.num_logs}")
         if self.frames_per_log < MIN_FRAMES_PER_LOG:

@@ -13,13 +13,14 @@ the dataclasses are rebuilt as plain records that keep their original class path
 
 from __future__ import annotations
 
-import importlib
-import pickle
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
+
+from navsim_gmf.errors import UserInputError
+from navsim_gmf.safe_pickle import UnsafePickleError, safe_load
 
 # Keys written by NAVSIM's run_create_submission_pickle.py (v1.1 and v2.x alike).
 METADATA_KEYS: Tuple[str, ...] = ("team_name", "authors", "email", "institution", "country / region")
@@ -37,20 +38,10 @@ EXPECTED_POSE_DTYPE = np.float32
 # How many individual problems to list before summarising (a broken agent fails every token).
 MAX_LISTED_PROBLEMS = 20
 
-# Globals a numpy array pickle needs (numpy 1.x and 2.x spell the module differently).
-_NUMPY_GLOBALS = {
-    ("numpy.core.multiarray", "_reconstruct"),
-    ("numpy._core.multiarray", "_reconstruct"),
-    ("numpy.core.multiarray", "scalar"),
-    ("numpy._core.multiarray", "scalar"),
-    ("numpy", "ndarray"),
-    ("numpy", "dtype"),
-}
-_BUILTIN_GLOBALS = {("collections", "OrderedDict"), ("builtins", "set"), ("builtins", "frozenset")}
 _RECORD_CLASS_PATHS = (TRAJECTORY_CLASS_PATH, SAMPLING_CLASS_PATH)
 
 
-class SubmissionError(ValueError):
+class SubmissionError(UserInputError, ValueError):
     """The file is not a readable submission (not a pickle, or a refused class inside)."""
 
 
@@ -76,19 +67,6 @@ def _record_class(class_path: str) -> type:
 _RECORD_CLASSES = {path: _record_class(path) for path in _RECORD_CLASS_PATHS}
 
 
-class _RestrictedUnpickler(pickle.Unpickler):
-    def find_class(self, module: str, name: str) -> Any:
-        if (module, name) in _NUMPY_GLOBALS or (module, name) in _BUILTIN_GLOBALS:
-            return getattr(importlib.import_module(module), name)
-        path = f"{module}.{name}"
-        if path in _RECORD_CLASSES:
-            return _RECORD_CLASSES[path]
-        raise SubmissionError(
-            f"refusing to unpickle {path!r}: a NAVSIM submission holds only NAVSIM Trajectory "
-            "objects with numpy arrays (was it written by another tool or a patched NAVSIM?)"
-        )
-
-
 def load_submission(path: Path) -> Dict[str, Any]:
     """Read a submission pickle without executing foreign code; raise SubmissionError if unreadable."""
     path = Path(path)
@@ -96,9 +74,12 @@ def load_submission(path: Path) -> Dict[str, Any]:
         raise SubmissionError(f"submission file not found: {path}")
     try:
         with path.open("rb") as handle:
-            submission = _RestrictedUnpickler(handle).load()
-    except SubmissionError:
-        raise
+            submission = safe_load(handle, _RECORD_CLASSES, what=str(path))
+    except UnsafePickleError as error:
+        raise SubmissionError(
+            f"{error} A NAVSIM submission holds only NAVSIM Trajectory objects with numpy arrays "
+            "(was it written by another tool or a patched NAVSIM?)"
+        ) from error
     except Exception as error:  # truncated file, not a pickle, ...
         raise SubmissionError(f"{path} is not a readable pickle: {error}") from error
     if not isinstance(submission, dict):
@@ -155,17 +136,20 @@ def _num_poses(trajectory: Any) -> int:
     return int(num_poses) if num_poses else DEFAULT_NUM_POSES
 
 
-def check_trajectory(token: str, trajectory: Any, num_poses: Optional[int] = None) -> List[str]:
-    """Problems with one prediction (empty if it is a valid NAVSIM Trajectory)."""
+def check_trajectory(token: str, trajectory: Any, num_poses: int = DEFAULT_NUM_POSES) -> List[str]:
+    """Problems with one prediction (empty if it is a valid NAVSIM Trajectory of ``num_poses`` poses)."""
     if _class_path(trajectory) != TRAJECTORY_CLASS_PATH:
         return [f"{token}: value is {_class_path(trajectory)}, expected {TRAJECTORY_CLASS_PATH}"]
     poses = getattr(trajectory, "poses", None)
     if not isinstance(poses, np.ndarray):
         return [f"{token}: poses is {type(poses).__name__}, expected a numpy array"]
-    expected = (num_poses or _num_poses(trajectory), POSE_DIM)
+    expected = (num_poses, POSE_DIM)
     problems = []
     if poses.shape != expected:
         problems.append(f"{token}: poses shape {poses.shape}, expected {expected}")
+    sampled = _num_poses(trajectory)
+    if sampled != num_poses:
+        problems.append(f"{token}: trajectory_sampling has {sampled} poses, expected {num_poses}")
     if poses.dtype != EXPECTED_POSE_DTYPE:
         problems.append(f"{token}: poses dtype {poses.dtype}, expected {np.dtype(EXPECTED_POSE_DTYPE)}")
     if np.issubdtype(poses.dtype, np.number) and not np.all(np.isfinite(poses)):
@@ -200,14 +184,17 @@ def _merge_table(value: Any, key: str, problems: List[str]) -> Dict[str, Any]:
 def validate_submission(
     submission: Mapping[str, Any],
     expected_tokens: Optional[Iterable[str]] = None,
-    num_poses: Optional[int] = None,
+    num_poses: int = DEFAULT_NUM_POSES,
 ) -> SubmissionReport:
     """Check a loaded submission dict.
 
     :param expected_tokens: the split's tokens; every one must have a first-stage (v2) or the only
         (v1) prediction. ``None`` skips the completeness check.
-    :param num_poses: the poses each trajectory must have; default: from its own sampling (8).
+    :param num_poses: the poses every trajectory must have: NAVSIM's leaderboard takes 8 (4 s at 2 Hz).
+    :raises ValueError: for ``num_poses`` < 1.
     """
+    if isinstance(num_poses, bool) or int(num_poses) != num_poses or num_poses < 1:
+        raise ValueError(f"num_poses must be an integer >= 1, got {num_poses!r}")
     version, table_keys = _prediction_tables(submission)
     report = SubmissionReport(version=version)
     for key in METADATA_KEYS:
@@ -225,8 +212,15 @@ def validate_submission(
         report.num_predictions[key] = len(table)
         if not table:
             report.problems.append(f"{key} is empty")
+        counts: Dict[int, int] = {}
         for token, trajectory in table.items():
             report.problems += check_trajectory(f"{key}[{token}]", trajectory, num_poses)
+            poses = getattr(trajectory, "poses", None)
+            if isinstance(poses, np.ndarray) and poses.ndim >= 1:
+                counts[poses.shape[0]] = counts.get(poses.shape[0], 0) + 1
+        if len(counts) > 1:
+            mix = ", ".join(f"{count} with {poses} poses" for poses, count in sorted(counts.items()))
+            report.problems.insert(0, f"{key}: trajectories of mixed lengths ({mix})")
     if expected_tokens is not None:
         expected = set(expected_tokens)
         predicted = set(tables[table_keys[0]])

@@ -117,8 +117,9 @@ def test_ddim_steps_give_finite_batch1_cpu_plans(agent, steps):
     with torch.no_grad():
         predictions = agent.model.planner  # the planner accepts the step count directly
         out = agent.model.backbone(features["camera_feature"], features["lidar_feature"])
-        ego, agents = agent.model.neck(out.bev_feature, features["status_feature"])
-        plan = predictions(ego, agents, out.bev_feature_upscale, features["status_feature"], num_inference_steps=steps)
+        neck = agent.model.neck(out.bev_feature, features["status_feature"])
+        plan = predictions(neck.ego_query, neck.agent_queries, out.bev_feature_upscale, neck.bev_tokens,
+                           num_inference_steps=steps)
     assert plan["trajectory"].shape == (1, 8, 3)
     assert torch.isfinite(plan["trajectory"]).all()
 

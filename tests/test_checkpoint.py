@@ -90,5 +90,5 @@ def test_corrupt_and_absent_files(tmp_path):
     truncated = tmp_path / "truncated.ckpt"
     torch.save(_model().state_dict(), truncated)
     truncated.write_bytes(truncated.read_bytes()[:50])
-    with pytest.raises(CheckpointError, match="could not read"):
+    with pytest.raises(CheckpointError, match="truncated.ckpt is not a PyTorch checkpoint"):
         read_state_dict(truncated)

@@ -10,7 +10,7 @@ from hydra.plugins.search_path_plugin import SearchPathPlugin
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
-from navsim_gmf.ablations import ABLATION_ROWS, CONFIG_DIR, ablation_config, rendered_files
+from navsim_gmf.ablations import ABLATION_ROWS, CONFIG_DIR, DIFFUSIONDRIVE_ROW, ablation_config, rendered_files
 from navsim_gmf.config import resolve_config
 from navsim_gmf.features.pillars import PillarConfig
 from navsim_gmf.model.fusion.registry import PAPER_ABLATIONS, PAPER_SYSTEM_ROWS
@@ -27,7 +27,17 @@ def test_shipped_yaml_matches_the_dataclasses():
 
 
 def test_every_paper_row_has_a_config():
-    assert set(ABLATION_ROWS) == set(PAPER_ABLATIONS) | set(PAPER_SYSTEM_ROWS)
+    assert set(ABLATION_ROWS) == set(PAPER_ABLATIONS) | set(PAPER_SYSTEM_ROWS) | {DIFFUSIONDRIVE_ROW}
+
+
+def test_diffusiondrive_config_is_the_table_1_baseline_network():
+    """agent=gmf_drive_diffusiondrive and the Table 1 baseline row build the same network (they differ
+    only in the training recipe: DiffusionDrive's cosine 6e-4 against the paper's step schedule)."""
+    reference, baseline = ablation_config(DIFFUSIONDRIVE_ROW), ablation_config("system_baseline")
+    assert reference.features.pillars.kind == "histogram" and reference.backbone.fusion.variant == "sa"
+    assert (reference.optimizer.lr, reference.optimizer.schedule) == (6e-4, "cosine")
+    for part in ("features", "targets", "backbone", "neck", "agent_head", "bev_head", "planner", "loss"):
+        assert getattr(reference, part) == getattr(baseline, part), part
 
 
 @pytest.mark.parametrize("row", sorted(ABLATION_ROWS))

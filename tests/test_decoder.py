@@ -1,4 +1,4 @@
-"""Tests of navsim_gmf.model.planner.decoder."""
+"""Tests of navsim_gmf.model.planner.decoder (DiffusionDrive's planner and our switches)."""
 
 from __future__ import annotations
 
@@ -15,13 +15,16 @@ from navsim_gmf.model.planner.decoder import (
     bev_bilinear_sample,
     bev_bilinear_sample_ref,
     sine_embedding,
+    timestep_embedding,
+    waypoint_embedding,
 )
 
-D, K, A = 32, 6, 5
+D, K, A, P = 32, 6, 5, 8
+TOKENS = 2  # the neck's token grid side in these tests
 
 
 def _config(**overrides) -> PlannerConfig:
-    kwargs = dict(d_model=D, num_heads=4, d_ffn=64, num_modes=K, sampling_heads=2, sampling_points=3, dropout=0.0)
+    kwargs = dict(d_model=D, num_heads=4, d_ffn=64, num_modes=K, dropout=0.0)
     kwargs.update(overrides)
     return PlannerConfig(**kwargs)
 
@@ -31,12 +34,21 @@ def _planner(**overrides) -> TruncatedDiffusionPlanner:
     return TruncatedDiffusionPlanner(_config(**overrides), torch.tensor(kinematic_anchor_set(K)))
 
 
-def _inputs(batch: int = 2, status: bool = True):
+def _inputs(batch: int = 2, status: bool = False):
     generator = torch.Generator().manual_seed(1)
     ego = torch.randn(batch, 1, D, generator=generator)
     agents = torch.randn(batch, A, D, generator=generator)
-    bev = torch.randn(batch, 64, 64, 64, generator=generator)
-    return ego, agents, bev, (torch.randn(batch, 8, generator=generator) if status else None)
+    bev = torch.randn(batch, 64, 16, 16, generator=generator)
+    tokens = torch.randn(batch, D, TOKENS, TOKENS, generator=generator)
+    return ego, agents, bev, tokens, (torch.randn(batch, 8, generator=generator) if status else None)
+
+
+def _record_decode(monkeypatch, planner):
+    """Record (noisy input, timesteps) of every cascade pass."""
+    calls = []
+    original = planner.decode
+    monkeypatch.setattr(planner, "decode", lambda *a: calls.append((a[0].clone(), a[1].clone())) or original(*a))
+    return calls
 
 
 def test_output_shapes_train_and_eval():
@@ -44,13 +56,23 @@ def test_output_shapes_train_and_eval():
     for training in (True, False):
         planner.train(training)
         out = planner(*_inputs())
-        assert out["trajectory"].shape == (2, 8, 3)
-        assert out["mode_trajectories"].shape == (2, 2, K, 8, 3)
+        assert out["trajectory"].shape == (2, P, 3)
+        assert out["mode_trajectories"].shape == (2, 2, K, P, 3)
         assert out["mode_logits"].shape == (2, 2, K)
-        assert out["mode_anchors"].shape == (2, K, 8, 2)
+        assert out["mode_anchors"].shape == (2, K, P, 2)
         best = out["mode_logits"][:, -1].argmax(-1)
         assert torch.equal(out["trajectory"], out["mode_trajectories"][torch.arange(2), -1, best])
         assert out["trajectory"][..., 2].abs().max() <= torch.pi
+
+
+def test_defaults_are_diffusiondrives_and_our_additions_are_off():
+    config = PlannerConfig()
+    assert (config.d_model, config.num_heads, config.d_ffn, config.num_layers, config.num_modes) == (256, 8, 1024, 2, 20)
+    assert (config.dropout, config.attention_dropout, config.cls_prior_prob) == (0.1, 0.0, 0.01)
+    assert (config.sampling_heads, config.sampling_points, config.learn_offsets, config.status_dim) == (1, 1, False, 0)
+    assert not (config.carry_query or config.ffn_residual or config.bev_sampling_norm or config.zero_init_film)
+    assert config.bev_value == "diffusiondrive" and config.waypoint_embed_space == "metric"
+    assert config.diffusion.inference_schedule == "diffusiondrive"
 
 
 def test_bilinear_sample_matches_reference_float64():
@@ -71,16 +93,30 @@ def test_bev_sampling_hits_the_metric_cell():
     torch.testing.assert_close(sampled, torch.tensor([1.0, 0.25, 0.0, 0.0, 0.0]))
 
 
+def test_point_sampler_reads_the_waypoint_cells_with_uniform_weights():
+    """DiffusionDrive's sampler: one bilinear sample per waypoint, softmax weights zero-initialised
+    (uniform), so one waypoint on a spike contributes 1/P of it."""
+    sampler = TrajectoryBEVSampler(_config())
+    assert sampler.offsets is None
+    with torch.no_grad():
+        sampler.output_proj.weight.copy_(torch.eye(D))
+    value = torch.zeros(1, D, 64, 64)
+    value[0, :, 42, 27] = torch.arange(1.0, D + 1)
+    points = torch.full((1, 1, P, 2), 20.5)
+    points[0, 0, 3] = torch.tensor([10.5, -4.5])
+    out = sampler(torch.randn(1, 1, D), points, value)
+    torch.testing.assert_close(out[0, 0], torch.arange(1.0, D + 1) / P)
+
+
 def test_deformable_sampler_with_zero_offsets_reads_the_waypoint_cell():
-    config = _config(sampling_heads=2, sampling_points=3, num_poses=8)
+    config = _config(sampling_heads=2, sampling_points=3, learn_offsets=True)
     sampler = TrajectoryBEVSampler(config)
     with torch.no_grad():
         sampler.offsets.bias.zero_()
         sampler.output_proj.weight.copy_(torch.eye(D))
-        sampler.output_proj.bias.zero_()
     value = torch.zeros(1, D, 64, 64)
     value[0, :, 42, 27] = torch.arange(1.0, D + 1)
-    points = torch.zeros(1, 1, 8, 2)
+    points = torch.zeros(1, 1, P, 2)
     points[..., 0], points[..., 1] = 10.5, -4.5
     out = sampler(torch.randn(1, 1, D), points, value)
     torch.testing.assert_close(out[0, 0], torch.arange(1.0, D + 1))
@@ -99,17 +135,35 @@ def test_sine_embedding_values():
     torch.testing.assert_close(embed[0], torch.cat([expected_x, expected_y]))
 
 
+def test_waypoint_embedding_puts_y_first():
+    """DiffusionDrive's gen_sineembed_for_position concatenates (y, x)."""
+    point = torch.tensor([[3.0, -0.25]])
+    embed = waypoint_embedding(point, 8)
+    torch.testing.assert_close(embed[0, :4], sine_embedding(point[:, 1:], 4)[0])
+    torch.testing.assert_close(embed[0, 4:], sine_embedding(point[:, :1], 4)[0])
+
+
+def test_timestep_embedding_values():
+    """sin / cos of t * exp(-ln(1e4) i / (dim/2 - 1)): frequencies 1, 1e4^(-1/3), 1e4^(-2/3), 1e-4."""
+    embed = timestep_embedding(torch.tensor([0, 10]), 8)
+    freqs = [1.0, 1e4 ** (-1 / 3), 1e4 ** (-2 / 3), 1e-4]
+    expected = torch.tensor([[0.0] * 4 + [1.0] * 4,
+                             [math.sin(10 * f) for f in freqs] + [math.cos(10 * f) for f in freqs]])
+    torch.testing.assert_close(embed, expected)
+    assert embed.dtype == torch.float32
+
+
 @pytest.mark.parametrize("space", ["metric", "normalised"])
 def test_waypoint_embedding_sees_the_configured_coordinates(space):
     """metric (DiffusionDrive): the embedding of the denormalised metres; normalised: of the [-1, 1] values."""
     planner = _planner(waypoint_embed_space=space)
     seen = {}
     planner.trajectory_embed.register_forward_pre_hook(lambda module, args: seen.update(x=args[0]))
-    noisy = torch.rand(2, K, 8, 2, generator=torch.Generator().manual_seed(3)) * 2 - 1
-    ego, agents, bev, status = _inputs()
-    planner.decode(noisy, torch.tensor([3, 7]), planner.bev_proj(bev), agents, planner._ego_memory(ego, status))
+    noisy = torch.rand(2, K, P, 2, generator=torch.Generator().manual_seed(3)) * 2 - 1
+    ego, agents, bev, tokens, _ = _inputs()
+    planner.decode(noisy, torch.tensor([3, 7]), planner.layer_values(bev, tokens), agents, ego)
     coords = planner.diffusion.denormalise(noisy) if space == "metric" else noisy
-    expected = sine_embedding(coords, planner.config.waypoint_embed_dim // 2).reshape(2, K, -1)
+    expected = waypoint_embedding(coords, planner.config.waypoint_embed_dim).reshape(2, K, -1)
     torch.testing.assert_close(seen["x"], expected)
 
 
@@ -127,40 +181,147 @@ def test_metric_waypoint_embedding_resolves_half_a_metre():
     assert float(normalised.abs()) <= 2 * math.pi * 0.5 / half_span_m
 
 
-def test_unknown_waypoint_embed_space_is_rejected():
-    with pytest.raises(ValueError, match="waypoint_embed_space"):
-        _config(waypoint_embed_space="polar")
+@pytest.mark.parametrize("field,value", [("waypoint_embed_space", "polar"), ("bev_value", "camera"),
+                                         ("cls_prior_prob", 1.0), ("attention_dropout", 1.0), ("d_model", 2)])
+def test_config_rejects(field, value):
+    with pytest.raises(ValueError, match=field):
+        _config(**{field: value, **({"num_heads": 1} if field == "d_model" else {})})
 
 
-def test_training_is_stochastic_eval_is_seeded(monkeypatch):
+@pytest.mark.parametrize("carry", [False, True])
+def test_every_layer_gets_the_anchor_query_unless_carry_query(carry):
+    """DiffusionDrive feeds both cascade layers the same anchor embedding; carry_query (ours) passes
+    the first layer's output query on."""
+    planner = _planner(carry_query=carry)
+    seen, outputs = [], []
+    for layer in planner.layers:
+        layer.register_forward_pre_hook(lambda module, args: seen.append(args[0].clone()))
+        layer.register_forward_hook(lambda module, args, out: outputs.append(out[0].clone()))
+    planner.train()
+    planner(*_inputs())
+    if carry:
+        torch.testing.assert_close(seen[1], outputs[0])
+    else:
+        torch.testing.assert_close(seen[1], seen[0])
+        assert not torch.allclose(seen[1], outputs[0])
+
+
+@pytest.mark.parametrize("residual", [False, True])
+def test_ffn_has_no_residual_unless_asked(residual):
+    """q = LN(FFN(q)) (DiffusionDrive): with an FFN that outputs zeros every mode's query becomes the
+    LayerNorm bias, so all modes score the same; ffn_residual keeps them apart."""
+    planner = _planner(ffn_residual=residual).eval()
+    with torch.no_grad():
+        for layer in planner.layers:
+            layer.ffn[-1].weight.zero_()
+            layer.ffn[-1].bias.zero_()
+            layer.ffn_norm.bias.normal_()
+        out = planner(*_inputs())
+    logits = out["mode_logits"][:, -1]
+    spread = (logits.max(-1).values - logits.min(-1).values).max()
+    assert (spread > 1e-3) == residual
+
+
+def test_heads_and_inits():
+    planner = _planner()
+    layer = planner.layers[0]
+    # Classification starts at the 0.01 prior, through two Linear-ReLU-LayerNorm blocks.
+    assert layer.cls_head[-1].bias.item() == pytest.approx(-math.log(99.0))
+    assert sum(isinstance(m, torch.nn.LayerNorm) for m in layer.cls_head) == 2
+    assert sum(isinstance(m, torch.nn.Linear) for m in layer.reg_head) == 3
+    assert sum(isinstance(m, torch.nn.LayerNorm) for m in planner.trajectory_embed) == 1
+    # The FiLM keeps nn.Linear's init (zero only with zero_init_film); the cascade layers are copies.
+    assert layer.film[-1].weight.abs().sum() > 0
+    assert _planner(zero_init_film=True).layers[0].film[-1].weight.abs().sum() == 0
+    for (name, a), b in zip(planner.layers[0].state_dict().items(), planner.layers[1].state_dict().values()):
+        assert torch.equal(a, b), name
+
+
+def test_bev_value_map_modes():
+    ego, agents, bev, tokens, _ = _inputs()
+    planner = _planner()
+    value = planner.bev_value(bev, tokens)
+    assert value.shape == (2, D, 16, 16)
+    assert not torch.allclose(value, planner.bev_value(bev, tokens + 1.0))  # the neck's tokens matter
+    with pytest.raises(ValueError, match="bev_tokens"):
+        planner.bev_value(bev, None)
+    fpn = _planner(bev_value="fpn")
+    torch.testing.assert_close(fpn.bev_value(bev, None), fpn.bev_value(bev, tokens))
+
+
+def test_value_projection_runs_once_per_layer_and_forward(monkeypatch):
+    planner = _planner().eval()
+    calls = []
+    for layer in planner.layers:
+        layer.bev_sampler.value_proj.register_forward_hook(lambda *args: calls.append(1))
+    with torch.no_grad():
+        planner(*_inputs())
+    assert len(calls) == planner.config.num_layers  # not once per denoising pass
+
+
+def test_eval_passes_use_diffusiondrives_timesteps(monkeypatch):
+    planner = _planner().eval()
+    calls = _record_decode(monkeypatch, planner)
+    with torch.no_grad():
+        planner(*_inputs())
+        planner(*_inputs(), num_inference_steps=3)
+    assert [int(t[0]) for _, t in calls] == [10, 0, 13, 7, 0]
+    even = _planner(diffusion={"inference_schedule": "even"}).eval()
+    calls = _record_decode(monkeypatch, even)
+    with torch.no_grad():
+        even(*_inputs())
+    assert [int(t[0]) for _, t in calls] == [8, 4]
+
+
+def test_random_number_contract(monkeypatch):
+    """Train: randint(0, T_trunc, (B,)) then randn((B, K, P, 2)) from the global RNG; eval with seed -1:
+    one randn((B, K, P, 2)) before anything else random (as DiffusionDrive's code draws them)."""
+    planner = _planner(diffusion={"inference_noise_seed": -1})
+    anchors = planner.diffusion.normalise(planner.anchors)[None].expand(2, -1, -1, -1)
+    calls = _record_decode(monkeypatch, planner)
+    planner.train()
+    torch.manual_seed(11)
+    timesteps = torch.randint(0, 50, (2,))
+    noise = torch.randn(2, K, P, 2)
+    torch.manual_seed(11)
+    planner(*_inputs())
+    assert torch.equal(calls[0][1], timesteps)
+    torch.testing.assert_close(calls[0][0], planner.diffusion.clip(planner.diffusion.add_noise(anchors, noise, timesteps)))
+    planner.eval()
+    calls.clear()
+    torch.manual_seed(12)
+    noise = torch.randn(2, K, P, 2)
+    torch.manual_seed(12)
+    with torch.no_grad():
+        planner(*_inputs())
+    start = torch.full((2,), 8)
+    torch.testing.assert_close(calls[0][0], planner.diffusion.clip(planner.diffusion.add_noise(anchors, noise, start)))
+
+
+def test_training_is_stochastic_and_seeded_eval_is_reproducible_per_sample():
     planner = _planner()
     inputs = _inputs()
     planner.train()
-    calls = []
-    original = planner.decode
-    monkeypatch.setattr(planner, "decode", lambda *a: calls.append(a[1].clone()) or original(*a))
     first, second = planner(*inputs), planner(*inputs)
     assert not torch.allclose(first["mode_trajectories"], second["mode_trajectories"])
-    assert len(calls) == 2 and all(int(t.max()) < 50 for t in calls)
     planner.eval()
-    calls.clear()
     with torch.no_grad():
         a, b = planner(*inputs), planner(*inputs)
-        three = planner(*inputs, num_inference_steps=3)
+        alone = planner(*(x[1:] if x is not None else None for x in inputs))
     assert torch.equal(a["trajectory"], b["trajectory"])
-    assert [int(t[0]) for t in calls] == [8, 4, 8, 4, 8, 5, 2]
-    assert torch.isfinite(three["trajectory"]).all()
+    # Every sample draws the same seeded noise, so its plan does not depend on its batch.
+    torch.testing.assert_close(alone["trajectory"][0], a["trajectory"][1], rtol=1e-5, atol=1e-5)
 
 
 def test_gradients_reach_every_parameter():
-    planner = _planner()
-    # Re-draw the zero-initialised layers (FiLM, sampling weights/offsets) so every gradient is non-zero.
+    planner = _planner(learn_offsets=True, sampling_heads=2, sampling_points=2, status_dim=8, bev_sampling_norm=True)
+    # Re-draw the zero-initialised layers (sampling weights / offsets) so every gradient is non-zero.
     with torch.no_grad():
         for layer in planner.layers:
-            for module in (layer.film[-1], layer.bev_sampler.weights, layer.bev_sampler.offsets):
+            for module in (layer.bev_sampler.weights, layer.bev_sampler.offsets):
                 module.weight.normal_(0.0, 0.1)
     planner.train()
-    out = planner(*_inputs())
+    out = planner(*_inputs(status=True))
     loss = out["mode_trajectories"].square().mean() + out["mode_logits"].square().mean()
     loss.backward()
     missing = [n for n, p in planner.named_parameters() if p.grad is None or p.grad.abs().max() == 0]
@@ -170,16 +331,16 @@ def test_gradients_reach_every_parameter():
 
 def test_batch_one_cpu_eval_and_bf16_autocast():
     planner = _planner().eval()
-    ego, agents, bev, status = _inputs(batch=1)
+    ego, agents, bev, tokens, _ = _inputs(batch=1)
     with torch.no_grad():
-        out = planner(ego, agents, bev, status)
-        assert out["trajectory"].shape == (1, 8, 3) and torch.isfinite(out["trajectory"]).all()
+        out = planner(ego, agents, bev, tokens)
+        assert out["trajectory"].shape == (1, P, 3) and torch.isfinite(out["trajectory"]).all()
         with torch.autocast("cpu", torch.bfloat16):
-            low = planner(ego, agents, bev, status)
+            low = planner(ego, agents, bev, tokens)
     assert low["trajectory"].dtype == torch.float32 and torch.isfinite(low["mode_trajectories"]).all()
     planner.train()
     with torch.autocast("cpu", torch.bfloat16):
-        low = planner(ego, agents, bev, status)
+        low = planner(ego, agents, bev, tokens)
     assert torch.isfinite(low["mode_trajectories"]).all() and torch.isfinite(low["mode_logits"]).all()
 
 
@@ -187,36 +348,26 @@ def test_anchors_travel_in_the_checkpoint():
     source = _planner()
     state = source.state_dict()
     assert torch.equal(state["anchors"], torch.tensor(kinematic_anchor_set(K)))
-    target = TruncatedDiffusionPlanner(_config(), torch.zeros(K, 8, 2))
+    target = TruncatedDiffusionPlanner(_config(), torch.zeros(K, P, 2))
     target.load_state_dict(state)
     assert torch.equal(target.anchors, source.anchors)
 
 
 def test_status_optional_and_errors():
-    planner = _planner(status_dim=0).eval()
-    ego, agents, bev, _ = _inputs(status=False)
+    planner = _planner().eval()
+    ego, agents, bev, tokens, _ = _inputs()
     with torch.no_grad():
-        assert planner(ego, agents, bev)["trajectory"].shape == (2, 8, 3)
-    with_status = _planner()
+        assert planner(ego, agents, bev, tokens)["trajectory"].shape == (2, P, 3)
+    with_status = _planner(status_dim=8)
     with pytest.raises(ValueError, match="status"):
-        with_status(ego, agents, bev)
+        with_status(ego, agents, bev, tokens)
     with pytest.raises(ValueError, match="anchors must have shape"):
-        TruncatedDiffusionPlanner(_config(), torch.zeros(K + 1, 8, 2))
+        TruncatedDiffusionPlanner(_config(), torch.zeros(K + 1, P, 2))
     with pytest.raises(ValueError, match="bev_map"):
-        with_status(ego, agents, bev[:, :32], torch.zeros(2, 8))
+        with_status(ego, agents, bev[:, :32], tokens, torch.zeros(2, 8))
+    with pytest.raises(ValueError, match="bev_tokens"):
+        planner(ego, agents, bev, tokens[:, :8])
     with pytest.raises(ValueError, match="sampling_heads"):
         _config(sampling_heads=5)
-
-
-def test_point_sampler_ablation_without_offsets():
-    planner = _planner(learn_offsets=False, sampling_heads=1, sampling_points=1)
-    assert all(layer.bev_sampler.offsets is None for layer in planner.layers)
-    out = planner(*_inputs())
-    (out["mode_trajectories"].sum() + out["mode_logits"].sum()).backward()
-    assert all(p.grad is not None for p in planner.parameters())
-    sampler = planner.layers[0].bev_sampler
-    points = torch.randn(2, K, 8, 2)
-    locations = sampler.sampling_locations(torch.randn(2, K, D), points)
-    torch.testing.assert_close(locations[:, :, 0], points)
     with pytest.raises(ValueError, match="sampling_points"):
         _config(learn_offsets=False, sampling_points=2)

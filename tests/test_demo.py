@@ -101,8 +101,8 @@ def test_quick_demo_end_to_end(tmp_path):
     assert metrics["methods"][demo.EXPERT_NAME]["L2@4s"] == 0.0
     for info in metrics["training"].values():
         assert info["steps"] == info["steps_budget"] == demo.QUICK_OVERRIDES["steps"]
-        # Full-batch training on the 3 quick samples: the loss must fall.
-        assert info["loss_last"] < info["loss_first"]
+        # Six steps prove the pipeline, not learning (tests/test_memorise.py does that).
+        assert math.isfinite(info["loss_first"]) and math.isfinite(info["loss_last"])
     # A machine too slow for the step budget stops at the safety cap; the result keeps the budget to report it.
     config = demo.DemoConfig(**demo.QUICK_OVERRIDES)
     job = {"variant": "gmf", "overrides": demo.agent_overrides(config, "gmf", None),
@@ -119,6 +119,6 @@ def test_demo_lr_follows_the_cosine_schedule_over_the_step_budget():
     optimizer = OptimizerConfig(**demo.agent_overrides(config, "gmf", None)["optimizer"])
     lrs = [optimizer.lr * _cosine_factor(optimizer, step) for step in range(config.steps + 1)]
     assert max(lrs) == pytest.approx(1e-3)
-    assert lrs[0] < lrs[9] < lrs[10] == pytest.approx(1e-3)  # linear warm-up to the peak
+    assert lrs[0] < lrs[8] < lrs[9] == lrs[10] == pytest.approx(1e-3)  # linear warm-up to the peak
     assert lrs[-1] == pytest.approx(1e-4)  # decays to lr * min_lr_fraction at the end of the budget
     assert all(a >= b for a, b in zip(lrs[10:], lrs[11:]))

@@ -51,14 +51,25 @@ def test_truncated_noise_timesteps_in_range_and_seeded():
         diffusion.add_truncated_noise(torch.zeros(3, 8, 2))
 
 
-def test_inference_timesteps():
+def test_inference_steps_diffusiondrive_schedule():
+    """DiffusionDrive: passes at round(i * 20 / n) for i = n-1..0, each DDIM update stepping t -> t - 1."""
     diffusion = TruncatedDiffusion(DiffusionConfig())
-    assert diffusion.inference_timesteps(1) == [8]
-    assert diffusion.inference_timesteps(2) == [8, 4]
-    assert diffusion.inference_timesteps(3) == [8, 5, 2]
-    assert diffusion.inference_timesteps(8) == list(range(8, 0, -1))
+    assert diffusion.inference_steps(1) == [(0, -1)]
+    assert diffusion.inference_steps(2) == [(10, 9), (0, -1)]
+    assert diffusion.inference_steps(3) == [(13, 12), (7, 6), (0, -1)]
+    assert diffusion.inference_steps(4) == [(15, 14), (10, 9), (5, 4), (0, -1)]
     with pytest.raises(ValueError, match="num_steps"):
-        diffusion.inference_timesteps(9)
+        diffusion.inference_steps(21)
+
+
+def test_inference_steps_even_schedule():
+    diffusion = TruncatedDiffusion(DiffusionConfig(inference_schedule="even"))
+    assert diffusion.inference_steps(1) == [(8, -1)]
+    assert diffusion.inference_steps(2) == [(8, 4), (4, -1)]
+    assert diffusion.inference_steps(3) == [(8, 5), (5, 2), (2, -1)]
+    assert [t for t, _ in diffusion.inference_steps(8)] == list(range(8, 0, -1))
+    with pytest.raises(ValueError, match="num_steps"):
+        diffusion.inference_steps(9)
 
 
 def test_ddim_step_matches_diffusers_float64():
@@ -77,8 +88,8 @@ def test_ddim_step_matches_diffusers_float64():
 
 
 @pytest.mark.parametrize("steps", [1, 2, 3])
-def test_denoise_with_perfect_model_follows_ddim(steps):
-    diffusion = TruncatedDiffusion(DiffusionConfig())
+def test_denoise_with_perfect_model_follows_ddim_on_the_even_schedule(steps):
+    diffusion = TruncatedDiffusion(DiffusionConfig(inference_schedule="even"))
     clean = torch.rand(2, 3, 8, 2) * 0.4 - 0.2
     seen = []
 
@@ -86,15 +97,42 @@ def test_denoise_with_perfect_model_follows_ddim(steps):
         seen.append((sample.clone(), t.clone()))
         return clean
 
-    out = diffusion.denoise(model_fn, clean, steps, torch.Generator().manual_seed(5))
+    noise = torch.randn(clean.shape, generator=torch.Generator().manual_seed(5))
+    out = diffusion.denoise(model_fn, clean, steps, noise=noise)
     assert torch.isfinite(out).all() and torch.equal(out, clean)
-    timesteps = diffusion.inference_timesteps(steps)
+    timesteps = [t for t, _ in diffusion.inference_steps(steps)]
     assert [int(t[0]) for _, t in seen] == timesteps
     # With the true x_0, deterministic DDIM keeps the same noise: x_t' = q(x_t' | x_0, eps).
-    noise = torch.randn(clean.shape, generator=torch.Generator().manual_seed(5))
     for (sample, t), timestep in zip(seen, timesteps):
         expected = diffusion.add_noise(clean, noise, torch.full((2,), timestep))
         torch.testing.assert_close(sample, expected.clamp(-1, 1), rtol=1e-5, atol=1e-5)
+
+
+def test_denoise_follows_diffusiondrives_use_of_diffusers():
+    """DiffusionDrive: noise at t = 8, scheduler.set_timesteps(1000), then for k in [10, 0] the model
+    sees clamp(x) and scheduler.step(x0, k, x) updates x (diffusers' own arithmetic as reference)."""
+    from diffusers import DDIMScheduler
+
+    diffusion = TruncatedDiffusion(DiffusionConfig())
+    anchors = torch.rand(2, 3, 8, 2) * 1.6 - 0.8
+    noise = torch.randn(anchors.shape, generator=torch.Generator().manual_seed(2))
+    layer = torch.nn.Linear(2, 2)
+    predict = lambda sample: (layer(sample) * 1.5).detach()  # noqa: E731 - an untrained denoiser
+    seen = []
+    out = diffusion.denoise(lambda s, t: seen.append((s.clone(), int(t[0]))) or predict(s), anchors, noise=noise)
+
+    reference = DDIMScheduler(num_train_timesteps=1000, beta_schedule="scaled_linear", prediction_type="sample")
+    reference.set_timesteps(1000)
+    sample = reference.add_noise(anchors, noise, torch.full((2,), 8))
+    expected_inputs = []
+    for k in (10, 0):
+        expected_inputs.append((sample.clamp(-1, 1), k))
+        x0 = predict(sample.clamp(-1, 1))
+        sample = reference.step(model_output=x0, timestep=k, sample=sample).prev_sample
+    assert [t for _, t in seen] == [10, 0]
+    for (ours, _), (theirs, _) in zip(seen, expected_inputs):
+        torch.testing.assert_close(ours, theirs, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(out, predict(expected_inputs[-1][0]))
 
 
 def test_denoise_finite_with_untrained_model():
@@ -111,7 +149,10 @@ def test_denoise_finite_with_untrained_model():
         ({"truncation_timesteps": 0}, "truncation_timesteps"),
         ({"beta_schedule": "cosine"}, "beta_schedule"),
         ({"prediction_type": "epsilon"}, "prediction_type"),
-        ({"num_inference_steps": 9}, "num_inference_steps"),
+        ({"num_inference_steps": 21}, "num_inference_steps"),
+        ({"num_inference_steps": 9, "inference_schedule": "even"}, "num_inference_steps"),
+        ({"inference_schedule": "karras"}, "inference_schedule"),
+        ({"inference_timestep_span": 0}, "inference_timestep_span"),
         ({"x_min_m": 60.0}, "x_max_m"),
         ({"beta_start": 0.5}, "beta_start"),
         ({"inference_start_timestep": 1000}, "inference_start_timestep"),

@@ -62,11 +62,15 @@ def test_decoder_layer_matches_torch_float64():
 def test_neck_shapes_and_errors():
     config = PerceptionNeckConfig(d_model=D, num_heads=4, d_ffn=64, num_layers=2, num_agents=5, dropout=0.0)
     neck = PerceptionNeck(config)
-    ego, agents = neck(torch.randn(2, 512, 8, 8), torch.randn(2, 8))
-    assert ego.shape == (2, 1, D) and agents.shape == (2, 5, D)
+    bev = torch.randn(2, 512, 8, 8)
+    ego, agents, tokens = neck(bev, torch.randn(2, 8))
+    assert ego.shape == (2, 1, D) and agents.shape == (2, 5, D) and tokens.shape == (2, D, 8, 8)
+    # The token map is the downscaled BEV map plus the positional embedding, cell by cell (row-major).
+    expected = neck.bev_downscale(bev) + neck.keyval_embedding[:-1].T.reshape(1, D, 8, 8)
+    torch.testing.assert_close(tokens, expected)
     # The status token is attended to: changing status changes the queries.
-    ego2, _ = neck(torch.zeros(2, 512, 8, 8), torch.ones(2, 8))
-    ego3, _ = neck(torch.zeros(2, 512, 8, 8), -torch.ones(2, 8))
+    ego2 = neck(torch.zeros(2, 512, 8, 8), torch.ones(2, 8)).ego_query
+    ego3 = neck(torch.zeros(2, 512, 8, 8), -torch.ones(2, 8)).ego_query
     assert not torch.allclose(ego2, ego3)
     with pytest.raises(ValueError, match="bev_feature"):
         neck(torch.randn(2, 512, 4, 4), torch.randn(2, 8))
@@ -79,8 +83,22 @@ def test_neck_shapes_and_errors():
 def test_neck_bf16_autocast_finite():
     neck = PerceptionNeck(PerceptionNeckConfig(d_model=D, num_heads=4, d_ffn=64, num_layers=1, num_agents=3))
     with torch.autocast("cpu", torch.bfloat16):
-        ego, agents = neck(torch.randn(1, 512, 8, 8), torch.randn(1, 8))
+        ego, agents, _ = neck(torch.randn(1, 512, 8, 8), torch.randn(1, 8))
     assert torch.isfinite(ego.float()).all() and torch.isfinite(agents.float()).all()
+
+
+def test_inits_follow_torch_and_transfuser():
+    """nn.Embedding's N(0, 1) embeddings, copies of one decoder layer (nn.TransformerDecoder), and
+    nn.MultiheadAttention's Xavier bound on the stacked input projection."""
+    torch.manual_seed(0)
+    neck = PerceptionNeck(PerceptionNeckConfig())
+    assert neck.keyval_embedding.std().item() == pytest.approx(1.0, abs=0.05)
+    for (name, a), b in zip(neck.layers[0].state_dict().items(), neck.layers[2].state_dict().values()):
+        assert torch.equal(a, b), name
+    attention = neck.layers[0].self_attn
+    bound = math.sqrt(6.0 / (256 + 3 * 256))
+    assert attention.q_proj.weight.abs().max() <= bound and attention.q_proj.weight.abs().max() > 0.95 * bound
+    assert attention.q_proj.bias.abs().max() == 0 and attention.out_proj.bias.abs().max() == 0
 
 
 def test_agent_head_ranges():
@@ -146,8 +164,9 @@ def test_bev_head_transfuser_mode_is_misaligned():
 
 
 def test_bev_head_errors():
+    assert BEVSemanticHeadConfig().mode == "transfuser"  # TransFuser's / DiffusionDrive's head by default
     with pytest.raises(ValueError, match="front_crop"):
-        BEVSemanticHeadConfig(output_height=256)
+        BEVSemanticHeadConfig(output_height=256, mode="front_crop")
     BEVSemanticHeadConfig(output_height=256, mode="transfuser")  # the original accepts any size
     with pytest.raises(ValueError, match="mode"):
         BEVSemanticHeadConfig(mode="centre")

@@ -59,9 +59,16 @@ def test_wta_trajectory_loss_exact_and_uses_anchor_not_prediction():
     logits = torch.zeros(1, 1, 2)
     config = LossConfig()
     out = trajectory_loss(preds, logits, anchors, gt, config)
-    torch.testing.assert_close(out["trajectory_cls_layer0"], torch.tensor(LN2 / 16 + 3 * LN2 / 16))
+    # Focal loss at p = 0.5: the positive 0.25 * ln2 / 4, the negative 0.75 * ln2 / 4; DiffusionDrive
+    # averages over the batch and the K = 2 modes, the "sum_modes" ablation sums over the modes.
+    focal_sum = LN2 / 16 + 3 * LN2 / 16
+    torch.testing.assert_close(out["trajectory_cls_layer0"], torch.tensor(focal_sum / 2))
     torch.testing.assert_close(out["trajectory_reg_layer0"], torch.tensor(1.0 / 3.0))
     torch.testing.assert_close(out["trajectory"], 10 * out["trajectory_cls_layer0"] + 8 * out["trajectory_reg_layer0"])
+    summed = trajectory_loss(preds, logits, anchors, gt, LossConfig(trajectory_cls_reduction="sum_modes"))
+    torch.testing.assert_close(summed["trajectory_cls_layer0"], torch.tensor(focal_sum))
+    with pytest.raises(ValueError, match="trajectory_cls_reduction"):
+        LossConfig(trajectory_cls_reduction="max")
 
 
 def test_wta_sums_over_layers():
@@ -166,7 +173,7 @@ def test_one_optimisation_step_reduces_the_loss():
     agent_head = AgentHead(AgentHeadConfig(d_model=d_model, d_ffn=64))
     bev_head = BEVSemanticHead(BEVSemanticHeadConfig())
     planner = TruncatedDiffusionPlanner(
-        PlannerConfig(d_model=d_model, num_heads=4, d_ffn=64, num_modes=4, sampling_heads=2, sampling_points=2, dropout=0.0),
+        PlannerConfig(d_model=d_model, num_heads=4, d_ffn=64, num_modes=4, dropout=0.0),
         torch.tensor(kinematic_anchor_set(4)),
     )
     modules = torch.nn.ModuleList([neck, agent_head, bev_head, planner]).train()
@@ -176,8 +183,8 @@ def test_one_optimisation_step_reduces_the_loss():
 
     def loss() -> torch.Tensor:
         torch.manual_seed(123)  # the same diffusion noise and timesteps on both evaluations
-        ego, agents = neck(bev, status)
-        out = planner(ego, agents, bev_up, status)
+        ego, agents, tokens = neck(bev, status)
+        out = planner(ego, agents, bev_up, tokens)
         out.update(agent_head(agents))
         out.update(bev_head(bev_up))
         return compute_losses(targets, out, LossConfig())[0]

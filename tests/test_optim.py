@@ -26,7 +26,8 @@ def test_paper_step_schedule():
 def test_cosine_schedule_warms_up_and_decays_to_min():
     config = OptimizerConfig(schedule="cosine", lr=6e-4, max_epochs=10, warmup_epochs=2, min_lr=1e-6)
     lrs = _lrs(config, 11)
-    assert lrs[0] < lrs[1] < lrs[2] == pytest.approx(6e-4)
+    # DiffusionDrive's WarmupCosLR: lr (e + 1) / warmup, so the last warm-up epoch is at the peak.
+    assert lrs[0] == pytest.approx(3e-4) and lrs[1] == pytest.approx(6e-4) and lrs[2] == pytest.approx(6e-4)
     assert all(a >= b for a, b in zip(lrs[2:], lrs[3:]))
     assert lrs[10] == pytest.approx(1e-6)
 

@@ -261,6 +261,187 @@ def test_double_backward_raises(backend):
 
 
 # --------------------------------------------------------------------------------------------
+# Numba backward kernel against its plain reference (scan_backward_ref)
+# --------------------------------------------------------------------------------------------
+
+# The staged kernel does the reference's operations in the same order: in float64 it agrees to
+# rounding (observed bit-identical), so the tolerance is far tighter than FLOAT64_TOL.
+KERNEL_FLOAT64_TOL = 1e-12
+needs_numba = pytest.mark.skipif(not numba_available(), reason="no numba")
+
+
+def _numba_module():
+    from navsim_gmf.ops import _scan_numba
+
+    return _scan_numba
+
+
+def _kernel_gates(kind: str, shape, seed: int = 0) -> torch.Tensor:
+    if kind == "zero":  # exact zeros, including a_0 and a_{L-1}
+        gates = _gates("uniform", shape, seed=seed)
+        gates[(torch.arange(gates.numel()).reshape(shape) % 3) == 0] = 0.0
+        gates[:, 0] = 0.0
+        gates[:, -1] = 0.0
+        return gates
+    if kind == "one":  # exactly 1: the gradient accumulates over the whole sequence
+        return torch.ones(shape, dtype=torch.float64)
+    return _gates(kind, shape, seed=seed)
+
+
+def _run_kernel_backward(a: torch.Tensor, h: torch.Tensor, grad_h: torch.Tensor, block=None):
+    kernels = _numba_module()
+    block = kernels.channel_block(a.shape[0], a.shape[2]) if block is None else block
+    grad_u, grad_a = torch.full_like(h, float("nan")), torch.full_like(h, float("nan"))
+    tiny = scan_module._as_numpy_scalar(scan_module._flush_tiny(h.dtype), h)
+    kernels.scan_backward(a.numpy(), h.numpy(), grad_h.numpy(), grad_u.numpy(), grad_a.numpy(), tiny, block)
+    return grad_u, grad_a
+
+
+# Lengths around the staging chunk (STAGE_BYTES / (D * 8) rows in float64: 512 at D=8, 64 at
+# D=64), widths below, at and around the 16-channel block unit, B=1 (rows split across threads).
+KERNEL_SHAPES = [(1, 1, 1), (2, 1, 5), (1, 2, 3), (3, 7, 70), (1, 300, 70), (2, 511, 8), (2, 512, 8),
+                 (1, 513, 8), (2, 129, 64), (1, 65, 17), (4, 33, 16), (2, 4097, 5)]
+
+
+@needs_numba
+@pytest.mark.parametrize("gate_kind", ["uniform", "zero", "one", "near_one", "near_zero", "signed"])
+@pytest.mark.parametrize("shape", KERNEL_SHAPES, ids=lambda shape: "x".join(map(str, shape)))
+def test_numba_backward_kernel_matches_reference_float64(gate_kind, shape):
+    kernels = _numba_module()
+    a, u = _kernel_gates(gate_kind, shape), _inputs(shape)
+    grad_h = _inputs(shape, seed=11)
+    h = diagonal_scan_ref(a, u)
+    want_u, want_a = kernels.scan_backward_ref(a.numpy(), h.numpy(), grad_h.numpy())
+    got_u, got_a = _run_kernel_backward(a, h, grad_h)
+    tight = dict(rtol=KERNEL_FLOAT64_TOL, atol=KERNEL_FLOAT64_TOL)
+    torch.testing.assert_close(got_u, torch.from_numpy(want_u), **tight)
+    torch.testing.assert_close(got_a, torch.from_numpy(want_a), **tight)
+    assert (got_a[:, 0] == 0).all()  # a_0 is never read
+    if shape[1] == 1:
+        assert torch.equal(got_u, grad_h)
+
+
+@needs_numba
+def test_numba_backward_kernel_matches_reference_float32():
+    kernels = _numba_module()
+    shape = (3, 700, 70)
+    a, u = _gates("near_one", shape, torch.float32), _inputs(shape, torch.float32)
+    grad_h = _inputs(shape, torch.float32, seed=11)
+    h = diagonal_scan_ref(a, u)
+    want_u, want_a = kernels.scan_backward_ref(a.numpy(), h.numpy(), grad_h.numpy())
+    got_u, got_a = _run_kernel_backward(a, h, grad_h)
+    torch.testing.assert_close(got_u, torch.from_numpy(want_u), rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(got_a, torch.from_numpy(want_a), rtol=1e-6, atol=1e-6)
+
+
+@needs_numba
+def test_numba_kernels_independent_of_channel_block():
+    # Every (b, d) column is computed identically whatever block of channels its job owns.
+    kernels = _numba_module()
+    shape = (2, 300, 70)
+    a, u = _gates("signed", shape), _inputs(shape)
+    grad_h = _inputs(shape, seed=11)
+    tiny = scan_module._as_numpy_scalar(scan_module.FLUSH_TINY_FLOAT64, a)
+    h = torch.empty_like(u)
+    kernels.scan_forward(a.numpy(), u.numpy(), h.numpy(), tiny, 70)
+    expected = _run_kernel_backward(a, h, grad_h, block=70)
+    for block in (1, 16, 48, 69, 1000):
+        h_block = torch.empty_like(u)
+        kernels.scan_forward(a.numpy(), u.numpy(), h_block.numpy(), tiny, block)
+        assert torch.equal(h_block, h)
+        for got, want in zip(_run_kernel_backward(a, h, grad_h, block=block), expected):
+            assert torch.equal(got, want)
+
+
+def test_channel_block_policy():
+    if not numba_available():
+        pytest.skip("no numba")
+    channel_block = _numba_module().channel_block
+    assert channel_block(2, 128, 2) == 128  # enough rows: whole rows, sequential streams
+    assert channel_block(8, 64, 4) == 64
+    assert channel_block(1, 128, 2) == 64  # one row, two threads: split in two
+    assert channel_block(1, 70, 2) == 48  # multiples of 16 channels: 48 + 22
+    assert channel_block(1, 128, 64) == 16  # never below 16 channels
+    assert channel_block(1, 8, 4) == 8
+    assert channel_block(3, 0, 2) == 1
+
+
+@needs_numba
+@pytest.mark.parametrize("gate_kind", ["uniform", "zero", "near_one"])
+def test_backward_reference_matches_autograd_through_reference(gate_kind):
+    # Checks the plain reference itself against autograd through the forward reference loop.
+    kernels = _numba_module()
+    shape = (2, 200, 5)
+    a = _kernel_gates(gate_kind, shape).requires_grad_(True)
+    u = _inputs(shape).requires_grad_(True)
+    grad_h = _inputs(shape, seed=11)
+    h = diagonal_scan_ref(a, u)
+    want_a, want_u = torch.autograd.grad(h, (a, u), grad_h)
+    ref_u, ref_a = kernels.scan_backward_ref(a.detach().numpy(), h.detach().numpy(), grad_h.numpy())
+    tight = dict(rtol=KERNEL_FLOAT64_TOL, atol=KERNEL_FLOAT64_TOL)
+    torch.testing.assert_close(torch.from_numpy(ref_u), want_u, **tight)
+    torch.testing.assert_close(torch.from_numpy(ref_a), want_a, **tight)
+
+
+@pytest.mark.parametrize("length", [1, 2, 130])
+def test_gradients_non_contiguous_inputs_and_upstream(backend, length):
+    # Gates stored (B, D, L), inputs strided, upstream gradient transposed storage.
+    a = _gates("near_one", (2, 9, length)).transpose(1, 2).requires_grad_(True)
+    u = _inputs((2, 2 * length, 18))[:, ::2, ::2].requires_grad_(True)
+    grad_out = _inputs((2, 9, length), seed=7).transpose(1, 2)
+    if length > 1:  # a length-1 transpose is trivially contiguous
+        assert not (a.is_contiguous() or u.is_contiguous() or grad_out.is_contiguous())
+    fast = torch.autograd.grad(diagonal_scan(a, u), (a, u), grad_out)
+    # At L = 1 the reference loop never reads a: its gradient is materialised as zeros.
+    slow = torch.autograd.grad(diagonal_scan_ref(a, u), (a, u), grad_out, materialize_grads=True)
+    for got, want in zip(fast, slow):
+        torch.testing.assert_close(got, want, rtol=FLOAT64_TOL, atol=FLOAT64_TOL)
+
+
+@needs_numba
+def test_numba_backward_from_concurrent_threads():
+    # No global mutable state: concurrent backward passes from Python threads agree with serial.
+    import threading
+
+    import numba
+
+    with scan_backend("numba"):
+        diagonal_scan(torch.rand(1, 4, 2, requires_grad=True), torch.rand(1, 4, 2)).sum().backward()
+    if numba.threading_layer() == "workqueue":
+        pytest.skip("numba's workqueue layer does not support concurrent parallel launches")
+    cases = []
+    for seed in range(4):
+        shape = (2, 500 + 37 * seed, 33)
+        a = _gates("uniform", shape, seed=seed).requires_grad_(True)
+        u = _inputs(shape, seed=seed + 10).requires_grad_(True)
+        cases.append((a, u, _inputs(shape, seed=seed + 20)))
+    with scan_backend("numba"):
+        serial = [torch.autograd.grad(diagonal_scan(a, u), (a, u), g) for a, u, g in cases]
+    results = [None] * len(cases)
+    errors = []
+
+    def work(index):
+        try:
+            a, u, g = cases[index]
+            with torch.enable_grad():
+                for _ in range(3):
+                    results[index] = torch.autograd.grad(diagonal_scan(a, u), (a, u), g)
+        except Exception as error:  # noqa: BLE001 - reported below
+            errors.append(error)
+
+    with scan_backend("numba"):
+        threads = [threading.Thread(target=work, args=(index,)) for index in range(len(cases))]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+    assert not errors
+    for got, want in zip(results, serial):
+        for got_tensor, want_tensor in zip(got, want):
+            assert torch.equal(got_tensor, want_tensor)
+
+
+# --------------------------------------------------------------------------------------------
 # Dtypes and autocast
 # --------------------------------------------------------------------------------------------
 

@@ -48,6 +48,7 @@ from navsim_gmf.navsim_api import (
     AbstractTargetBuilder,
     build_sensor_config,
 )
+from navsim_gmf.validation import reject_non_finite
 
 FEATURE_BUILDER_NAME = "gmf_drive_feature"
 TARGET_BUILDER_NAME = "gmf_drive_target"
@@ -86,6 +87,7 @@ class FeatureConfig:
     num_history_frames: int = 4
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         if len(self.cameras) != NUM_STITCHED_CAMERAS:
             raise ValueError(
                 f"FeatureConfig.cameras must name 3 cameras (left, front, right), got {self.cameras}"
@@ -172,7 +174,20 @@ class GMFFeatureBuilder(AbstractFeatureBuilder):
             )
         ego_status = _frame(agent_input.ego_statuses, index, "ego_statuses")
         features[STATUS_FEATURE_KEY] = torch.from_numpy(status_feature_from_ego_status(ego_status))
+        for key, tensor in features.items():
+            if not torch.isfinite(tensor).all():
+                raise ValueError(f"feature {key} came out with non-finite values (a corrupt sensor reading?)")
         return features
+
+
+def current_frame_index(scene: Any) -> int:
+    """Index of the scene's current frame (its last history frame), checked against its frames."""
+    history = int(scene.scene_metadata.num_history_frames)
+    if history < 1:
+        raise ValueError(f"scene has num_history_frames = {history}: it needs at least the current frame")
+    if len(scene.frames) < history:
+        raise ValueError(f"scene has {len(scene.frames)} frames but num_history_frames = {history}")
+    return history - 1
 
 
 def future_poses_of_scene(scene: Any, num_poses: int) -> np.ndarray:
@@ -183,11 +198,12 @@ def future_poses_of_scene(scene: Any, num_poses: int) -> np.ndarray:
     """
     if hasattr(scene, "get_future_trajectory"):
         return np.asarray(scene.get_future_trajectory(num_trajectory_frames=num_poses).poses)
-    current = int(scene.scene_metadata.num_history_frames) - 1
+    current = current_frame_index(scene)
     frames = scene.frames[current : current + num_poses + 1]
     if len(frames) != num_poses + 1:
         raise ValueError(
-            f"scene has {len(scene.frames) - current - 1} future frames, {num_poses} are needed"
+            f"scene has {len(scene.frames) - current - 1} future frames after its current frame "
+            f"(frame {current} of {len(scene.frames)}), {num_poses} are needed"
         )
     poses = np.asarray([frame.ego_status.ego_pose for frame in frames], dtype=np.float64)
     if poses.shape[1:] != (POSE_SIZE,):
@@ -212,8 +228,7 @@ class GMFTargetBuilder(AbstractTargetBuilder):
     def compute_targets(self, scene: Any) -> Dict[str, torch.Tensor]:
         """Unbatched target tensors of the scene's current frame (the last history frame)."""
         config = self._config
-        current = int(scene.scene_metadata.num_history_frames) - 1
-        frame = scene.frames[current]
+        frame = scene.frames[current_frame_index(scene)]
         annotations = frame.annotations
         trajectory = trajectory_target(future_poses_of_scene(scene, int(config.num_trajectory_poses)), config)
         agent_states, agent_labels = agent_targets(annotations.boxes, annotations.names, config)

@@ -19,6 +19,8 @@ from typing import Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
+from navsim_gmf.validation import reject_non_finite
+
 # TransFuser's crop on NAVSIM's 1920 x 1080 cameras, kept as fractions for other sizes.
 REFERENCE_IMAGE_HEIGHT = 1080
 REFERENCE_IMAGE_WIDTH = 1920
@@ -29,6 +31,8 @@ SIDE_COLUMN_CROP_FRACTION = REFERENCE_SIDE_COLUMN_CROP / REFERENCE_IMAGE_WIDTH
 IMAGE_CHANNELS = 3
 IMAGE_RANK = 3
 UINT8_MAX = 255.0
+# Smallest image side the crop fractions leave pixels of (the crops remove < half of each side).
+MIN_IMAGE_SIDE = 4
 # Stitching order, left to right in the output.
 STITCH_ORDER = ("cam_l0", "cam_f0", "cam_r0")
 
@@ -49,6 +53,7 @@ class CameraConfig:
     side_column_crop_fraction: float = SIDE_COLUMN_CROP_FRACTION
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         for name in ("output_width", "output_height"):
             value = getattr(self, name)
             if int(value) != value or value < 1:
@@ -93,6 +98,9 @@ def _check_image(image: Optional[np.ndarray], camera_name: str) -> np.ndarray:
     if image.dtype != np.uint8:
         # TransFuser resizes the uint8 image (rounding there is part of the feature).
         raise ValueError(f"camera image {camera_name!r} must be uint8, got {image.dtype}")
+    if min(image.shape[:2]) < MIN_IMAGE_SIDE:
+        raise ValueError(f"camera image {camera_name!r} is {image.shape[0]} x {image.shape[1]} pixels: too small to crop "
+                         f"and stitch (at least {MIN_IMAGE_SIDE} per side)")
     return image
 
 

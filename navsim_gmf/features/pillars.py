@@ -32,6 +32,8 @@ from typing import Any, Dict, List, Tuple
 
 import numpy as np
 
+from navsim_gmf.validation import reject_non_finite, require_less, require_positive
+
 try:  # numba is a declared dependency; the numpy path keeps the module usable without it.
     import numba
 except ImportError:  # pragma: no cover - exercised by forcing backend="numpy" in the tests
@@ -118,6 +120,13 @@ class PillarConfig:
     # Points with z >= this (m) are dropped in every variant: NAVSIM's max_height_lidar (100 m)
     # removes only spurious returns, and sharing it keeps the variants' occupancy identical.
     max_height: float = 100.0
+    # Physically impossible values (a corrupt sweep, a unit error): points with z below this (m)
+    # are dropped, and intensities / ring indices outside [0, max_intensity] / [0, max_ring] are
+    # clipped into them, so one absurd value cannot turn a pillar's statistics into inf or NaN.
+    # Counted in a log line (sanitize_points). 256 is more rings than any LiDAR has.
+    min_height: float = -100.0
+    max_intensity: float = 255.0
+    max_ring: float = 255.0
     # Histogram only: points with z > this (m) form the "above" channel (NAVSIM lidar_split_height).
     split_height: float = 0.2
     # Histogram only: also emit the z <= split_height channel, first (NAVSIM's use_ground_plane,
@@ -141,6 +150,7 @@ class PillarConfig:
     backend: str = BACKEND_AUTO
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         if self.kind not in PILLAR_KINDS:
             raise ValueError(f"PillarConfig.kind must be one of {PILLAR_KINDS}, got {self.kind!r}")
         if self.backend not in PILLAR_BACKENDS:
@@ -165,6 +175,8 @@ class PillarConfig:
                 )
         if not math.isfinite(self.max_height):
             raise ValueError(f"PillarConfig.max_height must be finite, got {self.max_height}")
+        require_less(self, "min_height", "max_height")
+        require_positive(self, "max_intensity", "max_ring")
         if not math.isfinite(self.split_height):
             raise ValueError(f"PillarConfig.split_height must be finite, got {self.split_height}")
         if int(self.hist_max_per_pixel) != self.hist_max_per_pixel or self.hist_max_per_pixel < 1:
@@ -261,6 +273,37 @@ def _read_columns(config: PillarConfig) -> Tuple[int, ...]:
 def _log_nonfinite(num_nonfinite: int, num_points: int) -> None:
     if num_nonfinite:
         logger.debug("pillars: dropped %d non-finite points of %d", num_nonfinite, num_points)
+
+
+def sanitize_points(points: np.ndarray, config: PillarConfig) -> Tuple[np.ndarray, int, int]:
+    """Drop points below ``min_height`` and clip intensity / ring into their physical ranges.
+
+    Non-finite values are left to the binning (dropped and counted there). Returns the cloud
+    (the input itself when nothing is wrong, so a clean sweep costs one pass of comparisons),
+    the number of dropped points and the number of clipped values; both are logged.
+    """
+    z = points[:, COL_Z]
+    too_low = z < config.min_height
+    clip_columns = () if config.kind == KIND_HISTOGRAM else (
+        (COL_INTENSITY, config.max_intensity), (COL_RING, config.max_ring))
+    # Non-finite values are not clipped: the binning drops their points, as for any other column.
+    out_of_range = [(column, high, ((points[:, column] < 0) | (points[:, column] > high)) & np.isfinite(points[:, column]))
+                    for column, high in clip_columns]
+    num_dropped = int(np.count_nonzero(too_low))
+    num_clipped = sum(int(np.count_nonzero(mask)) for _, _, mask in out_of_range)
+    if not num_dropped and not num_clipped:
+        return points, 0, 0
+    cleaned = points.copy() if num_clipped else points
+    for column, high, mask in out_of_range:
+        if mask.any():
+            np.clip(cleaned[:, column], 0.0, high, out=cleaned[:, column])
+    if num_dropped:
+        cleaned = cleaned[~too_low]
+    logger.warning(
+        "pillars: dropped %d of %d LiDAR points below z = %g m and clipped %d intensity / ring values into "
+        "[0, %g] / [0, %g] (PillarConfig.min_height, max_intensity, max_ring): physically impossible values",
+        num_dropped, points.shape[0], config.min_height, num_clipped, config.max_intensity, config.max_ring)
+    return cleaned, num_dropped, num_clipped
 
 
 # ----------------------------------------------------------------------------------------------
@@ -661,6 +704,7 @@ def compute_pillar_features(
     :raises ValueError: for a points array that is not (N, 5) or (N, 6).
     """
     points, config = _resolve(points, config)
+    points = sanitize_points(points, config)[0]
     dtype = np.dtype(dtype)
     height, width = config.grid_shape
     num_points = points.shape[0]
@@ -703,6 +747,7 @@ def compute_pillar_features_ref(
     Same contract and output; used only by the tests (it is slow).
     """
     points, config = _resolve(points, config)
+    points = sanitize_points(points, config)[0]
     height, width = config.grid_shape
     out = np.zeros((config.num_channels, height, width), dtype=np.float64)
     x_edges, y_edges = grid_edges(config)

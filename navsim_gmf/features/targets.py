@@ -25,6 +25,7 @@ provides another. Layers are matched by ``.name`` so a stand-in enum works too.
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from typing import Any, Dict, List, Optional, Sequence, Tuple
@@ -34,6 +35,7 @@ import numpy as np
 from shapely import affinity
 
 from navsim_gmf.navsim_api import SemanticMapLayer, make_point
+from navsim_gmf.validation import reject_non_finite
 
 # Box layout of NAVSIM Annotations.boxes (BoundingBoxIndex): x, y, z, length, width, height, heading.
 BOX_SIZE = 7
@@ -41,6 +43,20 @@ BOX_X, BOX_Y, BOX_Z, BOX_LENGTH, BOX_WIDTH, BOX_HEIGHT, BOX_HEADING = range(BOX_
 # Agent target layout (TransFuser BoundingBox2DIndex): x, y, heading, length, width.
 AGENT_STATE_COLUMNS = (BOX_X, BOX_Y, BOX_HEADING, BOX_LENGTH, BOX_WIDTH)
 AGENT_STATE_SIZE = len(AGENT_STATE_COLUMNS)
+
+logger = logging.getLogger(__name__)
+
+
+def finite_boxes(boxes: np.ndarray) -> np.ndarray:
+    """(N,) bool: the boxes whose x, y, heading, length and width are all finite. A box with a NaN
+    or inf in any of them is no target (it would become a NaN label or an arbitrary polygon)."""
+    return np.isfinite(boxes[:, list(AGENT_STATE_COLUMNS)]).all(axis=1)
+
+
+def _log_dropped_boxes(num_dropped: int, num_boxes: int, what: str) -> None:
+    if num_dropped:
+        logger.warning("targets: dropped %d of %d annotation boxes with non-finite x, y, heading, length or "
+                       "width from the %s", num_dropped, num_boxes, what)
 POSE_SIZE = 3
 MASK_ON = 255
 HALF = 0.5
@@ -100,6 +116,7 @@ class TargetConfig:
     pedestrian_names: Tuple[str, ...] = ("pedestrian",)
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         for name in ("num_trajectory_poses", "max_agents", "bev_height", "bev_width", "centerline_thickness"):
             value = getattr(self, name)
             if int(value) != value or value < 1:
@@ -194,10 +211,13 @@ def agent_targets(
     boxes = _boxes_array(boxes, names)
     states = np.zeros((int(config.max_agents), AGENT_STATE_SIZE), dtype=np.float32)
     labels = np.zeros(int(config.max_agents), dtype=bool)
+    finite = finite_boxes(boxes)
+    _log_dropped_boxes(int(np.count_nonzero(~finite)), len(boxes), "agent targets")
     keep = [
         index
         for index, name in enumerate(names)
         if name in config.agent_names
+        and finite[index]
         and config.agent_x_min <= boxes[index, BOX_X] <= config.agent_x_max
         and config.agent_y_min <= boxes[index, BOX_Y] <= config.agent_y_max
     ]
@@ -324,8 +344,9 @@ def _box_mask(
     boxes: np.ndarray, names: Sequence[str], wanted: Sequence[str], trig_dtype: Any, config: TargetConfig
 ) -> np.ndarray:
     canvas = _canvas(config)
-    for box, name in zip(boxes, names):
-        if name in wanted:
+    finite = finite_boxes(boxes) if len(boxes) else np.zeros(0, bool)
+    for box, name, usable in zip(boxes, names, finite):
+        if name in wanted and usable:
             cv2.fillPoly(canvas, [_to_pixels(box_corners(box, trig_dtype), config)], color=MASK_ON)
     return _canvas_to_mask(canvas)
 

@@ -29,6 +29,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from navsim_gmf.model.fusion.registry import FusionConfig, build_fusion_stage
+from navsim_gmf.validation import reject_non_finite
 
 NUM_STAGES = 4
 # ResNet-style encoders halve the resolution five times (stem conv, max-pool, stages 2..4).
@@ -85,6 +86,7 @@ class BackboneConfig:
     use_image_feature: bool = False
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         if not self.image_architecture:
             raise ValueError("image_architecture must name a timm model")
         if not self.lidar_architecture:

@@ -37,7 +37,8 @@ class GMFDriveModel(nn.Module):
         self.bev_head = BEVSemanticHead(config.bev_head)
         self.planner = TruncatedDiffusionPlanner(config.planner, anchors)
 
-    def _check_inputs(self, features: Mapping[str, torch.Tensor]) -> None:
+    def _check_inputs(self, features: Mapping[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+        """The three feature tensors, checked (names, shapes, dtype, finiteness) and in the model's dtype."""
         missing = [key for key in (CAMERA_KEY, LIDAR_KEY, STATUS_KEY) if key not in features]
         if missing:
             raise KeyError(f"features lack {missing} (present: {sorted(features)})")
@@ -55,14 +56,32 @@ class GMFDriveModel(nn.Module):
                 f"{LIDAR_KEY} must be (B, {', '.join(map(str, expected_lidar))}) for pillar kind "
                 f"{pillars.kind!r}, got {tuple(lidar.shape)} (features built with another config?)"
             )
+        if camera.shape[0] == 0:
+            raise ValueError(f"the feature batch is empty (B = 0): {CAMERA_KEY} {tuple(camera.shape)}")
+        dtype = next(self.parameters()).dtype
+        checked: Dict[str, torch.Tensor] = {}
+        for key in (CAMERA_KEY, LIDAR_KEY, STATUS_KEY):
+            tensor = features[key]
+            if not tensor.is_floating_point():
+                raise TypeError(f"{key} must be a floating-point tensor, got {tensor.dtype}")
+            if tensor.shape[0] != camera.shape[0]:
+                raise ValueError(f"{key} has batch {tensor.shape[0]}, {CAMERA_KEY} has {camera.shape[0]}")
+            bad = ~torch.isfinite(tensor)
+            if bad.any():
+                raise ValueError(f"{key} holds {int(bad.sum())} non-finite values (NaN or inf) of {tensor.numel()}")
+            # Half or double features (a cache, a user's own pipeline) run in the model's own dtype.
+            checked[key] = tensor.to(dtype)
+        return checked
 
     def forward(self, features: Mapping[str, torch.Tensor]) -> Dict[str, torch.Tensor]:  # noqa: D102
-        self._check_inputs(features)
-        status = features[STATUS_KEY].float()
+        features = self._check_inputs(features)
+        status = features[STATUS_KEY]
         backbone = self.backbone(features[CAMERA_KEY], features[LIDAR_KEY])
-        ego_query, agent_queries = self.neck(backbone.bev_feature, status)
+        neck = self.neck(backbone.bev_feature, status)
         predictions: Dict[str, torch.Tensor] = {}
-        predictions.update(self.agent_head(agent_queries))
+        predictions.update(self.agent_head(neck.agent_queries))
         predictions.update(self.bev_head(backbone.bev_feature_upscale))
-        predictions.update(self.planner(ego_query, agent_queries, backbone.bev_feature_upscale, status))
+        predictions.update(
+            self.planner(neck.ego_query, neck.agent_queries, backbone.bev_feature_upscale, neck.bev_tokens, status)
+        )
         return predictions

@@ -3,7 +3,7 @@
 Shapes (B = batch, D = ``d_model``, A = ``num_agents``):
 
 - :class:`PerceptionNeck`: ``bev_feature (B, 512, 8, 8)``, ``status (B, 8)`` ->
-  ``ego_query (B, 1, D)``, ``agent_queries (B, A, D)``.
+  :class:`NeckOutput` ``ego_query (B, 1, D)``, ``agent_queries (B, A, D)``, ``bev_tokens (B, D, 8, 8)``.
 - :class:`AgentHead`: ``agent_queries (B, A, D)`` -> ``{"agent_states": (B, A, 5), "agent_labels": (B, A)}``.
 - :class:`BEVSemanticHead`: ``bev_feature_upscale (B, 64, 64, 64)`` -> ``{"bev_semantic_map": (B, 7, 128, 256)}``.
 
@@ -13,13 +13,16 @@ and :class:`Float32LayerNorm`).
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
-from typing import Dict, Optional
+from typing import Dict, NamedTuple, Optional
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from navsim_gmf.validation import reject_non_finite
 
 # Agent state layout, as NAVSIM's BoundingBox2DIndex: x, y, heading, length, width.
 AGENT_STATE_DIM = 5
@@ -27,6 +30,8 @@ AGENT_XY = slice(0, 2)
 AGENT_HEADING = 2
 AGENT_SIZE = slice(3, 5)
 BEV_HEAD_MODES = ("front_crop", "transfuser")
+# nn.MultiheadAttention stacks the q, k and v input projections into one (3D, D) matrix.
+MHA_STACKED_PROJECTIONS = 3
 CONV3_PADDING = 1
 
 
@@ -52,7 +57,8 @@ class Float32MultiheadAttention(nn.Module):
 
     Projections run in the autocast dtype; the score matrix, softmax and weighted sum are float32, so
     fp16 training cannot overflow the logits. Equivalent to ``nn.MultiheadAttention(batch_first=True)``
-    (tested in float64).
+    (tested in float64), initialised as it is, and with its dropout on the attention weights as an
+    ``nn.Dropout`` module (``attention_dropout``), so every random draw of the model is a module's.
     """
 
     def __init__(self, d_model: int, num_heads: int, dropout: float = 0.0) -> None:
@@ -65,7 +71,19 @@ class Float32MultiheadAttention(nn.Module):
         self.k_proj = nn.Linear(d_model, d_model)
         self.v_proj = nn.Linear(d_model, d_model)
         self.out_proj = nn.Linear(d_model, d_model)
-        self.dropout = dropout
+        self.attention_dropout = nn.Dropout(dropout)
+        self._reset_parameters()
+
+    def _reset_parameters(self) -> None:
+        # nn.MultiheadAttention's init: one Xavier-uniform draw over the stacked (3D, D) input
+        # projection, i.e. each of q, k, v uniform in +-sqrt(6 / (D + 3D)); zero biases; the output
+        # projection keeps nn.Linear's weight init with a zero bias.
+        d_model = self.q_proj.in_features
+        bound = math.sqrt(6.0 / (d_model + MHA_STACKED_PROJECTIONS * d_model))
+        for proj in (self.q_proj, self.k_proj, self.v_proj):
+            nn.init.uniform_(proj.weight, -bound, bound)
+            nn.init.zeros_(proj.bias)
+        nn.init.zeros_(self.out_proj.bias)
 
     def forward(
         self, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor, key_padding_mask: Optional[torch.Tensor] = None
@@ -80,11 +98,19 @@ class Float32MultiheadAttention(nn.Module):
             scores = float32_or_wider(q) @ float32_or_wider(k).transpose(-1, -2) / math.sqrt(self.head_dim)
             if key_padding_mask is not None:
                 scores = scores.masked_fill(key_padding_mask[:, None, None, :], float("-inf"))
-            weights = torch.softmax(scores, dim=-1)
-            weights = F.dropout(weights, p=self.dropout, training=self.training)
+            weights = self.attention_dropout(torch.softmax(scores, dim=-1))
             mixed = weights @ float32_or_wider(v)
-        mixed = mixed.to(v.dtype).transpose(1, 2).reshape(batch, len_q, d_model)
-        return self.out_proj(mixed)
+        # nn.MultiheadAttention(batch_first=True) computes the output sequence-first and returns a
+        # (B, Lq, D) view of (Lq, B, D) memory. The same layout here makes a following nn.Dropout draw
+        # its mask in the same memory order, so seeded training matches DiffusionDrive's mask for mask.
+        mixed = mixed.to(v.dtype).permute(2, 0, 1, 3).reshape(len_q, batch, d_model)
+        return self.out_proj(mixed).transpose(0, 1)
+
+
+def clones(module: nn.Module, count: int) -> nn.ModuleList:
+    """``count`` deep copies of ``module``: identical initial weights, as ``nn.TransformerDecoder`` and
+    DiffusionDrive's cascade build their layers."""
+    return nn.ModuleList(copy.deepcopy(module) for _ in range(count))
 
 
 class TransformerDecoderLayer(nn.Module):
@@ -131,6 +157,7 @@ class PerceptionNeckConfig:
     num_agents: int = 30
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         for name in ("bev_channels", "bev_token_height", "bev_token_width", "status_dim", "d_model",
                      "num_heads", "d_ffn", "num_layers", "num_agents"):
             if getattr(self, name) < 1:
@@ -141,8 +168,24 @@ class PerceptionNeckConfig:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
 
 
+class NeckOutput(NamedTuple):
+    """Outputs of :class:`PerceptionNeck`."""
+
+    # (B, 1, D): the ego query, the planner's conditioning.
+    ego_query: torch.Tensor
+    # (B, A, D): one query per agent slot.
+    agent_queries: torch.Tensor
+    # (B, D, h, w): the BEV key/value tokens (downscaled map + positional embedding) as a map;
+    # DiffusionDrive's planner upsamples them into its BEV value map.
+    bev_tokens: torch.Tensor
+
+
 class PerceptionNeck(nn.Module):
-    """64 BEV tokens + 1 status token (learned positional embedding) decoded by 1 + A learned queries."""
+    """64 BEV tokens + 1 status token (learned positional embedding) decoded by 1 + A learned queries.
+
+    TransFuser's / DiffusionDrive's: the embeddings start N(0, 1) (``nn.Embedding``'s init) and the
+    decoder layers are copies of one layer (``nn.TransformerDecoder``'s init).
+    """
 
     def __init__(self, config: PerceptionNeckConfig) -> None:
         super().__init__()
@@ -150,15 +193,13 @@ class PerceptionNeck(nn.Module):
         num_tokens = config.bev_token_height * config.bev_token_width + 1
         self.bev_downscale = nn.Conv2d(config.bev_channels, config.d_model, kernel_size=1)
         self.status_encoding = nn.Linear(config.status_dim, config.d_model)
-        self.keyval_embedding = nn.Parameter(torch.randn(num_tokens, config.d_model) * config.d_model**-0.5)
-        self.query_embedding = nn.Parameter(torch.randn(1 + config.num_agents, config.d_model) * config.d_model**-0.5)
-        self.layers = nn.ModuleList(
-            TransformerDecoderLayer(config.d_model, config.num_heads, config.d_ffn, config.dropout)
-            for _ in range(config.num_layers)
-        )
+        self.keyval_embedding = nn.Parameter(torch.randn(num_tokens, config.d_model))
+        self.query_embedding = nn.Parameter(torch.randn(1 + config.num_agents, config.d_model))
+        layer = TransformerDecoderLayer(config.d_model, config.num_heads, config.d_ffn, config.dropout)
+        self.layers = clones(layer, config.num_layers)
 
-    def forward(self, bev_feature: torch.Tensor, status: torch.Tensor) -> "tuple[torch.Tensor, torch.Tensor]":
-        """bev_feature (B, C, h, w), status (B, S) -> ego_query (B, 1, D), agent_queries (B, A, D)."""
+    def forward(self, bev_feature: torch.Tensor, status: torch.Tensor) -> NeckOutput:
+        """bev_feature (B, C, h, w), status (B, S) -> :class:`NeckOutput`."""
         cfg = self.config
         expected = (cfg.bev_channels, cfg.bev_token_height, cfg.bev_token_width)
         if bev_feature.dim() != 4 or tuple(bev_feature.shape[1:]) != expected:
@@ -172,7 +213,8 @@ class PerceptionNeck(nn.Module):
         queries = self.query_embedding[None].expand(batch, -1, -1)
         for layer in self.layers:
             queries = layer(queries, keyval)
-        return queries[:, :1], queries[:, 1:]
+        token_map = keyval[:, :-1].transpose(1, 2).reshape(batch, cfg.d_model, cfg.bev_token_height, cfg.bev_token_width)
+        return NeckOutput(ego_query=queries[:, :1], agent_queries=queries[:, 1:], bev_tokens=token_map)
 
 
 @dataclass
@@ -186,6 +228,7 @@ class AgentHeadConfig:
     xy_range_m: float = 32.0
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         if self.d_model < 1 or self.d_ffn < 1:
             raise ValueError(f"d_model and d_ffn must be >= 1, got {self.d_model}, {self.d_ffn}")
         if self.xy_range_m <= 0:
@@ -227,12 +270,14 @@ class BEVSemanticHeadConfig:
     # target_pixel_size_m wide with row 0 at x = 0 (front half only) and column 0 at y = -map_range_m.
     map_range_m: float = 32.0
     target_pixel_size_m: float = 0.25
-    # "front_crop": crop the map's front half (x >= 0) before upsampling, so each target pixel sees the
-    # map cell at the same place (our fix). "transfuser": upsample the full +-32 m map onto the
-    # front-half target (the original's spatial mismatch), for ablation.
-    mode: str = "front_crop"
+    # "transfuser" (TransFuser's and DiffusionDrive's): upsample the full +-32 m map onto the
+    # front-half target, a spatial mismatch the original has. "front_crop" (ours, an ablation): crop
+    # the map's front half (x >= 0) before upsampling, so each target pixel sees the map cell at
+    # its own place.
+    mode: str = "transfuser"
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         for name in ("in_channels", "num_classes", "output_height", "output_width"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

@@ -1,45 +1,86 @@
 """Numba CPU kernels for :mod:`navsim_gmf.ops.scan` (imported lazily: importing numba costs ~0.5 s).
 
 Layout: C-contiguous (B, L, D) arrays. Each parallel job owns one batch row and one block of
-``D_BLOCK`` channels and walks t sequentially, keeping the running state in a small local array;
-the innermost loop runs over the block's contiguous channels. The recurrence is sequential in t
-only, independent across b and d.
+channels (by default the whole row of D channels, see :func:`channel_block`) and walks t
+sequentially, keeping the running state in a small local array; the innermost loop runs over the
+block's contiguous channels. The recurrence is sequential in t only, independent across b and d.
 
 Why the kernels index 1-D slices of flattened arrays instead of ``x[b, t, d]``: with 3-D indexing
 LLVM did not vectorise the channel loop (it cannot rule out that the output aliases the inputs
 through the strided index arithmetic); per-step 1-D slices made the forward 8-12x faster
 (measured 12.6 ms -> 1.1 ms for B=8, L=4096, D=64, one thread), on par with ``numpy.add``.
 
+Why whole rows: a job that owns only part of each D-row walks memory with a stride (e.g. 256 of
+every 512 bytes at D=128), which the hardware prefetchers serve badly; whole rows make every job's
+accesses one sequential stream per array (forward kernel 1.6-2x faster at B=2, D=128; docs/scan.md).
+
+Why the backward is staged: its recurrence runs from t = L-1 down, and walking memory downwards
+was measured 1.5-3.3x slower than upwards on a 2-core AMD EPYC (same kernel, same bytes). The backward
+therefore works on chunks of rows taken from the top: it copies a chunk's gates and upstream
+gradient *upwards* into two small cache-resident buffers, runs the reverse recurrence inside
+them, then writes both gradients *upwards*. Every memory stream is ascending within a chunk.
+
 Values whose magnitude falls below ``tiny`` are flushed to zero so that products of gates in
 (0, 1) never enter the float denormal range, where x86 arithmetic is 10-100x slower. The test is
 written ``not (abs(x) < tiny)`` so that NaN propagates instead of being flushed.
+
+Thread safety: no module-level mutable state; each job allocates its own state and staging
+buffers, and the kernels release the GIL (``nogil``).
 """
 
 from __future__ import annotations
+
+from typing import Optional, Tuple
 
 import numba
 import numpy as np
 from numba import prange
 
-# Channels per parallel job: 64 float32 = 256 B = four cache lines per time step, long enough for
-# the vector loop, short enough that B=1 inference still splits D=128+ over two or more threads.
-D_BLOCK = 64
+# Smallest channel block when rows are split across threads: 16 float32 = one 64-byte line.
+D_BLOCK_MIN = 16
+# Bytes of each of the backward's two staging buffers per job: with the state row, ~2 x 32 KiB
+# stays in L1/L2 while a chunk's reverse recurrence runs. Chunks never have fewer rows than:
+STAGE_BYTES = 32768
+STAGE_MIN_ROWS = 8
 
 _JIT = dict(parallel=True, cache=True, nogil=True, fastmath=False, error_model="numpy", boundscheck=False)
 
 
+def channel_block(batch: int, width: int, n_threads: Optional[int] = None) -> int:
+    """Channels per parallel job for (batch, ., width) arrays: the whole row when there are at
+    least as many batch rows as threads (one sequential stream per array per job); otherwise the
+    row is split into just enough blocks (multiples of ``D_BLOCK_MIN`` channels) to give every
+    thread a job. ``n_threads`` defaults to numba's current thread count (per calling thread).
+
+    Computed here in Python and passed to the kernels: calling ``numba.get_num_threads`` inside
+    a kernel would make it uncacheable (numba refuses to cache its ctypes pointer).
+    """
+    n_threads = numba.get_num_threads() if n_threads is None else n_threads
+    if width <= D_BLOCK_MIN or batch >= n_threads:
+        return max(width, 1)
+    split = min(-(-n_threads // batch), -(-width // D_BLOCK_MIN))
+    block = -(-width // split)
+    block = -(-block // D_BLOCK_MIN) * D_BLOCK_MIN
+    return min(block, width)
+
+
 @numba.njit(**_JIT)
-def scan_forward(a: np.ndarray, u: np.ndarray, h: np.ndarray, tiny: float) -> None:
-    """h[b, 0] = u[b, 0]; h[b, t] = a[b, t] * h[b, t - 1] + u[b, t], written into ``h``."""
+def scan_forward(a: np.ndarray, u: np.ndarray, h: np.ndarray, tiny: float, block: int) -> None:
+    """h[b, 0] = u[b, 0]; h[b, t] = a[b, t] * h[b, t - 1] + u[b, t], written into ``h``.
+
+    ``block``: channels per parallel job, normally :func:`channel_block` (any value >= 1 gives
+    the same result).
+    """
     batch, length, width = a.shape
-    n_blocks = (width + D_BLOCK - 1) // D_BLOCK
+    block = max(1, min(block, width))
+    n_blocks = (width + block - 1) // block
     zero = h.dtype.type(0)
     a_flat, u_flat, h_flat = a.reshape(-1), u.reshape(-1), h.reshape(-1)
     for job in prange(batch * n_blocks):
         b = job // n_blocks
-        d_start = (job % n_blocks) * D_BLOCK
-        n = min(D_BLOCK, width - d_start)
-        state = np.zeros(D_BLOCK, dtype=h.dtype)  # h_{-1} = 0, so h_0 = u_0 needs no special case
+        d_start = (job % n_blocks) * block
+        n = min(block, width - d_start)
+        state = np.zeros(block, dtype=h.dtype)  # h_{-1} = 0, so h_0 = u_0 needs no special case
         for t in range(length):
             start = (b * length + t) * width + d_start
             gates = a_flat[start : start + n]
@@ -54,6 +95,26 @@ def scan_forward(a: np.ndarray, u: np.ndarray, h: np.ndarray, tiny: float) -> No
                 out[j] = x
 
 
+@numba.njit(cache=True, nogil=True, fastmath=False, error_model="numpy", boundscheck=False)
+def _copy(out: np.ndarray, x: np.ndarray) -> None:
+    for i in range(out.shape[0]):
+        out[i] = x[i]
+
+
+@numba.njit(cache=True, nogil=True, fastmath=False, error_model="numpy", boundscheck=False)
+def _copy_flushed(out: np.ndarray, x: np.ndarray, tiny: float) -> None:
+    zero = out.dtype.type(0)
+    for i in range(out.shape[0]):
+        value = x[i]
+        out[i] = value if not (abs(value) < tiny) else zero
+
+
+@numba.njit(cache=True, nogil=True, fastmath=False, error_model="numpy", boundscheck=False)
+def _multiply(out: np.ndarray, x: np.ndarray, y: np.ndarray) -> None:
+    for i in range(out.shape[0]):
+        out[i] = x[i] * y[i]
+
+
 @numba.njit(**_JIT)
 def scan_backward(
     a: np.ndarray,
@@ -62,51 +123,102 @@ def scan_backward(
     grad_u: np.ndarray,
     grad_a: np.ndarray,
     tiny: float,
+    block: int,
 ) -> None:
     """Reverse recurrence g_t = grad_h_t + a_{t+1} g_{t+1}; grad_u = g, grad_a_t = g_t h_{t-1}.
 
-    The same walk as :func:`scan_forward`, run from t = L-1 down with the gates shifted by one
-    step, fused with the grad_a product so that the backward reads each input once
-    (grad_a_0 = 0 because h_{-1} = 0).
+    One pass over the data, in chunks of rows taken from the top (t = L-1 down); per chunk:
+    1. upwards, stage grad_h_t and the shifted, flushed gate a_{t+1} (0 for t = L-1) into two
+       small buffers;
+    2. downwards inside the buffers (cache-resident): g_t = a_{t+1} g_{t+1} + grad_h_t, flushed,
+       with g carried across chunks in ``state``;
+    3. upwards, write grad_u_t = g_t and grad_a_t = g_t h_{t-1} (grad_a_0 = 0: h_{-1} = 0).
+    When a job owns whole rows, a chunk is one contiguous span of each array and steps 1 and 3
+    are single loops over it. Same operations in the same order as the plain reverse loop
+    (:func:`scan_backward_ref`): identical results apart from flushed tiny values.
+    ``block`` as in :func:`scan_forward`.
     """
     batch, length, width = a.shape
-    n_blocks = (width + D_BLOCK - 1) // D_BLOCK
+    block = max(1, min(block, width))
+    n_blocks = (width + block - 1) // block
+    rows = max(STAGE_MIN_ROWS, STAGE_BYTES // (block * a.itemsize))
     zero = h.dtype.type(0)
     a_flat, h_flat = a.reshape(-1), h.reshape(-1)
     grad_h_flat, grad_u_flat, grad_a_flat = grad_h.reshape(-1), grad_u.reshape(-1), grad_a.reshape(-1)
     for job in prange(batch * n_blocks):
         b = job // n_blocks
-        d_start = (job % n_blocks) * D_BLOCK
-        n = min(D_BLOCK, width - d_start)
-        if length == 0:
-            continue
-        state = np.zeros(D_BLOCK, dtype=h.dtype)
-        # g_{L-1} = grad_h_{L-1}: no later step (and no a_L to multiply a zero state by).
-        start = (b * length + length - 1) * width + d_start
-        upstream = grad_h_flat[start : start + n]
-        out_u = grad_u_flat[start : start + n]
-        for j in range(n):
-            g = upstream[j]
-            g = g if not (abs(g) < tiny) else zero
-            state[j] = g
-            out_u[j] = g
-        # Step t finishes grad_a_t = g_t h_{t-1} and computes g_{t-1} in one pass over the block.
-        for t in range(length - 1, 0, -1):
-            start = (b * length + t) * width + d_start
-            gates = a_flat[start : start + n]
-            previous_h = h_flat[start - width : start - width + n]
-            out_a = grad_a_flat[start : start + n]
-            upstream = grad_h_flat[start - width : start - width + n]
-            out_u = grad_u_flat[start - width : start - width + n]
-            for j in range(n):
-                g_t = state[j]
-                out_a[j] = g_t * previous_h[j]
-                gate = gates[j]
-                gate = gate if not (abs(gate) < tiny) else zero
-                g = gate * g_t + upstream[j]
-                g = g if not (abs(g) < tiny) else zero
-                state[j] = g
-                out_u[j] = g
-        out_a = grad_a_flat[b * length * width + d_start : b * length * width + d_start + n]
-        for j in range(n):
-            out_a[j] = zero
+        d_start = (job % n_blocks) * block
+        n = min(block, width - d_start)
+        base = b * length * width + d_start
+        whole_rows = n == width  # then a chunk of rows is one contiguous span of memory
+        state = np.zeros(block, dtype=h.dtype)  # g_{t+1}: zero above the last step
+        gate_stage = np.empty(rows * block, dtype=h.dtype)
+        g_stage = np.empty(rows * block, dtype=h.dtype)
+        end = length
+        while end > 0:
+            begin = max(0, end - rows)
+            count = end - begin
+            top = base + begin * width  # first element of the chunk
+            gated = count if end < length else count - 1  # rows t of the chunk with an a_{t+1}
+            first = 1 if begin == 0 else 0  # rows of the chunk from `first` on have an h_{t-1}
+            # 1. Upwards: stage grad_h_t and the flushed a_{t+1}.
+            if whole_rows:
+                span = count * width
+                _copy(g_stage[:span], grad_h_flat[top : top + span])
+                gated_span = gated * width
+                _copy_flushed(gate_stage[:gated_span], a_flat[top + width : top + width + gated_span], tiny)
+            else:
+                for r in range(count):
+                    start = top + r * width
+                    _copy(g_stage[r * block : r * block + n], grad_h_flat[start : start + n])
+                for r in range(gated):
+                    start = top + (r + 1) * width
+                    _copy_flushed(gate_stage[r * block : r * block + n], a_flat[start : start + n], tiny)
+            if gated < count:  # t = L-1: nothing follows, so g_{L-1} = grad_h_{L-1}
+                last_gates = gate_stage[gated * block : gated * block + n]
+                for j in range(n):
+                    last_gates[j] = zero
+            # 2. Downwards inside the staged chunk.
+            for r in range(count - 1, -1, -1):
+                gates = gate_stage[r * block : r * block + n]
+                g_row = g_stage[r * block : r * block + n]
+                for j in range(n):
+                    g = gates[j] * state[j] + g_row[j]
+                    g = g if not (abs(g) < tiny) else zero
+                    state[j] = g
+                    g_row[j] = g
+            # 3. Upwards: grad_u_t = g_t, grad_a_t = g_t h_{t-1}.
+            if whole_rows:
+                span = count * width
+                skip = first * width
+                _copy(grad_u_flat[top : top + span], g_stage[:span])
+                previous_h = h_flat[top + skip - width : top + span - width]
+                _multiply(grad_a_flat[top + skip : top + span], g_stage[skip:span], previous_h)
+            else:
+                for r in range(count):
+                    start = top + r * width
+                    _copy(grad_u_flat[start : start + n], g_stage[r * block : r * block + n])
+                for r in range(first, count):
+                    start = top + r * width
+                    previous_h = h_flat[start - width : start - width + n]
+                    _multiply(grad_a_flat[start : start + n], g_stage[r * block : r * block + n], previous_h)
+            if first:
+                first_row = grad_a_flat[base : base + n]
+                for j in range(n):
+                    first_row[j] = zero
+            end = begin
+
+
+def scan_backward_ref(a: np.ndarray, h: np.ndarray, grad_h: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Plain reference of :func:`scan_backward`: a numpy loop over t (vectorised over B and D),
+    no staging, no blocks, no flushing. Returns (grad_u, grad_a) for (B, L, D) inputs."""
+    length = a.shape[1]
+    grad_u = np.empty_like(grad_h)
+    grad_a = np.zeros_like(grad_h)  # grad_a_0 = 0: a_0 is never read
+    g = np.zeros_like(grad_h[:, 0]) if length else None
+    for t in range(length - 1, -1, -1):
+        g = grad_h[:, t] + (a[:, t + 1] * g if t + 1 < length else 0)
+        grad_u[:, t] = g
+        if t > 0:
+            grad_a[:, t] = g * h[:, t - 1]
+    return grad_u, grad_a

@@ -42,6 +42,8 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
+from navsim_gmf.validation import reject_non_finite
+
 __all__ = [
     "ScanConfig",
     "SCAN_BACKENDS",
@@ -86,6 +88,7 @@ class ScanConfig:
     chunk_size: int = 64
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         if self.backend not in SCAN_BACKENDS:
             raise ValueError(f"ScanConfig.backend must be one of {SCAN_BACKENDS}, got {self.backend!r}")
         if not isinstance(self.chunk_size, int) or not (
@@ -339,7 +342,8 @@ def _numba_scan(a: Tensor, u: Tensor, tiny: float) -> Tensor:
     kernels = _numba_kernels()
     a, u = a.contiguous(), u.contiguous()
     h = torch.empty_like(u)
-    kernels.scan_forward(a.numpy(), u.numpy(), h.numpy(), _as_numpy_scalar(tiny, h))
+    block = kernels.channel_block(a.shape[0], a.shape[2])
+    kernels.scan_forward(a.numpy(), u.numpy(), h.numpy(), _as_numpy_scalar(tiny, h), block)
     return h
 
 
@@ -347,10 +351,15 @@ def _numba_scan_backward(a: Tensor, h: Tensor, grad_h: Tensor, tiny: float) -> T
     kernels = _numba_kernels()
     # grad_h of a sum is an expanded (stride-0) tensor: make it a real array first.
     grad_h = grad_h.contiguous()
+    # The kernel writes every element of both (grad_a_0 = 0 included), so empty is safe. They
+    # must be fresh: autograd owns what backward returns (it may become .grad), so no reuse.
     grad_u = torch.empty_like(h)
     grad_a = torch.empty_like(h)
+    # Channels per parallel job: whole rows unless B is below numba's thread count.
+    block = kernels.channel_block(a.shape[0], a.shape[2])
     kernels.scan_backward(
-        a.numpy(), h.numpy(), grad_h.numpy(), grad_u.numpy(), grad_a.numpy(), _as_numpy_scalar(tiny, h)
+        a.numpy(), h.numpy(), grad_h.numpy(), grad_u.numpy(), grad_a.numpy(), _as_numpy_scalar(tiny, h),
+        block,
     )
     return grad_a, grad_u
 

@@ -8,23 +8,25 @@
 from __future__ import annotations
 
 import argparse
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from navsim_gmf.atomic import atomic_write_text, prepare_output_folder
 from navsim_gmf.synth.cameras import CameraConfig
 from navsim_gmf.synth.lidar import LidarConfig
+from navsim_gmf.synth.manifest import MANIFEST_NAME, IncompleteSplitError, check_split, split_manifest
 from navsim_gmf.synth.nuplan_map import GpkgConfig, write_nuplan_maps
 from navsim_gmf.synth.roadmap import build_road_map
 from navsim_gmf.synth.world import WorldConfig, simulate_log
 from navsim_gmf.synth.writer import WriterConfig, write_log
 
 MAPS_FOLDER = "maps"
+LOGS_FOLDER, BLOBS_FOLDER = "navsim_logs", "sensor_blobs"
 LOG_NAME_FORMAT = "synth-{split}-{index:04d}"
-
-
 @dataclass
 class SplitInfo:
     """Where a generated split lives."""
@@ -40,11 +42,15 @@ def generate_split(out_root, split: str = "mini", num_logs: int = 2, frames_per_
                    image_size: Tuple[int, int] = (1080, 1920), map_location: str = "us-nv-las-vegas-strip",
                    world: Optional[WorldConfig] = None, lidar: Optional[LidarConfig] = None,
                    write_cameras: bool = True, write_lidar: bool = True, write_maps: bool = True,
-                   gpkg: Optional[GpkgConfig] = None) -> SplitInfo:
+                   gpkg: Optional[GpkgConfig] = None, overwrite: bool = False) -> SplitInfo:
     """Simulates `num_logs` logs of `frames_per_log` 2 Hz frames and writes them with the maps.
 
     NAVSIM's SceneLoader cuts logs into scenes of num_history + num_future frames (4 + 10 by default),
     so `frames_per_log` >= 14 gives at least one scene per log. Same seed -> identical output.
+    The split's manifest is written last: until then the reader refuses the split.
+
+    :param overwrite: replace an existing split of this name (its logs and sensor files); without it
+        an existing, non-empty split raises OutputExistsError.
     """
     if num_logs < 1 or frames_per_log < 1:
         raise ValueError(f"num_logs and frames_per_log must be >= 1, got {num_logs}, {frames_per_log}")
@@ -54,6 +60,9 @@ def generate_split(out_root, split: str = "mini", num_logs: int = 2, frames_per_
     writer = WriterConfig(camera=CameraConfig(image_size=tuple(image_size)), lidar=lidar or LidarConfig(),
                           map_location=map_location, write_cameras=write_cameras, write_lidar=write_lidar)
     out_root = Path(out_root)
+    logs_path, blobs_path = out_root / LOGS_FOLDER / split, out_root / BLOBS_FOLDER / split
+    for folder in (logs_path, blobs_path):
+        prepare_output_folder(folder, overwrite, f"navsim-gmf synth (split {split!r})")
     road_map = build_road_map(world.map)
     maps_root = out_root / MAPS_FOLDER
     if write_maps:
@@ -66,7 +75,8 @@ def generate_split(out_root, split: str = "mini", num_logs: int = 2, frames_per_
         name = LOG_NAME_FORMAT.format(split=split, index=index)
         write_log(sim, out_root, split, name, index, writer, np.random.default_rng(write_seed))
         names.append(name)
-    return SplitInfo(out_root, out_root / "navsim_logs" / split, out_root / "sensor_blobs" / split, maps_root, names)
+    atomic_write_text(logs_path / MANIFEST_NAME, json.dumps(split_manifest(logs_path, blobs_path, names), indent=1))
+    return SplitInfo(out_root, logs_path, blobs_path, maps_root, names)
 
 
 def synth_main(argv: Optional[Sequence[str]] = None) -> int:
@@ -83,15 +93,17 @@ def synth_main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--no-cameras", action="store_true")
     parser.add_argument("--no-lidar", action="store_true")
     parser.add_argument("--no-maps", action="store_true", help="skip the GPKG maps (e.g. already written)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing split of this name (default: refuse to mix two runs)")
     args = parser.parse_args(argv)
     info = generate_split(args.out, args.split, args.logs, args.frames, args.seed, (args.height, args.width),
                           args.location, write_cameras=not args.no_cameras, write_lidar=not args.no_lidar,
-                          write_maps=not args.no_maps)
+                          write_maps=not args.no_maps, overwrite=args.overwrite)
     print(f"wrote {len(info.log_names)} logs to {info.logs_path}")
     print(f"export NUPLAN_MAPS_ROOT={info.maps_root} NUPLAN_MAP_VERSION=nuplan-maps-v1.0")
     print(f"export OPENSCENE_DATA_ROOT={info.out_root}")
     return 0
 
 
-__all__ = ["SplitInfo", "generate_split", "synth_main", "WorldConfig", "LidarConfig", "CameraConfig",
+__all__ = ["SplitInfo", "generate_split", "check_split", "IncompleteSplitError", "synth_main", "WorldConfig", "LidarConfig", "CameraConfig",
            "GpkgConfig"]

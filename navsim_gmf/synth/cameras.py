@@ -16,6 +16,8 @@ from typing import Dict, List, Tuple
 import cv2
 import numpy as np
 
+from navsim_gmf.validation import reject_non_finite
+
 # NAVSIM's camera keys in the logs (lower-cased they become the `Cameras` attributes)
 CAMERA_NAMES = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
 CAMERA_YAWS_DEG = {"CAM_F0": 0.0, "CAM_L0": 55.0, "CAM_L1": 110.0, "CAM_L2": 150.0,
@@ -50,6 +52,7 @@ class CameraConfig:
     render_radius_m: float = 90.0  # map elements and boxes farther away are not drawn
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         h, w = self.image_size
         if h < 8 or w < 8:
             raise ValueError(f"image_size must be at least 8 x 8, got {self.image_size}")

@@ -20,6 +20,8 @@ from typing import Callable, Optional, Tuple
 
 import numpy as np
 
+from navsim_gmf.validation import reject_non_finite
+
 PCD_FIELDS = ("x", "y", "z", "intensity", "ring", "lidar_info")
 PCD_VERSION = "0.7"
 PCD_FLOAT_SIZE = 4
@@ -51,6 +53,7 @@ class LidarConfig:
     lidar_id: int = 0  # NAVSIM merges 5 LiDARs (ids 0..4); we simulate one
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         if self.num_beams < 1:
             raise ValueError(f"num_beams must be >= 1, got {self.num_beams}")
         lo, hi = self.elevation_range_deg

@@ -19,7 +19,9 @@ import numpy as np
 from shapely import affinity
 from shapely.geometry import LineString
 
+from navsim_gmf.atomic import atomic_directory
 from navsim_gmf.synth.roadmap import MAP_LOCATION_EPSG, MAP_LOCATION_ORIGINS, STOP_SIGN_TYPE, RoadMap
+from navsim_gmf.validation import reject_non_finite
 
 NUPLAN_MAP_VERSION = "nuplan-maps-v1.0"  # NAVSIM hard-codes this version string
 MAP_FILE_VERSION = "synth-1.0"  # folder between the location and map.gpkg
@@ -36,6 +38,7 @@ class GpkgConfig:
     write_rasters: bool = True  # raster tables are unused by NAVSIM; tests may skip them for speed
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         if self.raster_resolution_m <= 0:
             raise ValueError(f"raster_resolution_m must be > 0, got {self.raster_resolution_m}")
 
@@ -172,15 +175,19 @@ def write_location_gpkg(road_map: RoadMap, location: str, path: Path, config: Gp
 
 def write_nuplan_maps(road_map: RoadMap, maps_root: Path, config: Optional[GpkgConfig] = None,
                       locations: Optional[List[str]] = None) -> Path:
-    """Writes all locations' GPKGs and the version json under `maps_root`; returns `maps_root`."""
+    """Writes all locations' GPKGs and the version json under `maps_root`; returns `maps_root`.
+
+    Built in a temporary folder that replaces `maps_root` at the end: an interrupted run never
+    leaves a partial GPKG where a reader looks.
+    """
     config = config or GpkgConfig()
     maps_root = Path(maps_root)
-    maps_root.mkdir(parents=True, exist_ok=True)
-    meta = {}
-    for location in locations or sorted(MAP_LOCATION_ORIGINS):
-        gpkg = maps_root / location / MAP_FILE_VERSION / "map.gpkg"
-        meta[location] = write_location_gpkg(road_map, location, gpkg, config)
-    (maps_root / f"{NUPLAN_MAP_VERSION}.json").write_text(json.dumps(meta, indent=1))
+    with atomic_directory(maps_root) as building:
+        meta = {}
+        for location in locations or sorted(MAP_LOCATION_ORIGINS):
+            gpkg = building / location / MAP_FILE_VERSION / "map.gpkg"
+            meta[location] = write_location_gpkg(road_map, location, gpkg, config)
+        (building / f"{NUPLAN_MAP_VERSION}.json").write_text(json.dumps(meta, indent=1))
     return maps_root
 
 

@@ -15,13 +15,15 @@ from __future__ import annotations
 
 import enum
 import json
-import pickle
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 from typing import Any, Dict, Iterable, List, Optional
 
 import numpy as np
+
+from navsim_gmf.safe_pickle import safe_load
+from navsim_gmf.synth.manifest import check_split
 
 from navsim_gmf.synth.cameras import CAMERA_NAMES, decode_jpeg
 from navsim_gmf.synth.lidar import decode_pcd
@@ -360,9 +362,10 @@ class SynthSceneLoader:
         window = num_history_frames + num_future_frames
         stride = frame_interval or window
         self.scene_frames: Dict[str, List[Dict[str, Any]]] = {}
-        for log in sorted(self.logs_path.glob("*.pkl")):
+        log_names = check_split(self.logs_path, self.blobs_path)  # refuses incomplete or mixed splits
+        for log in (self.logs_path / f"{name}.pkl" for name in log_names):
             with open(log, "rb") as handle:
-                frames = pickle.load(handle)
+                frames = safe_load(handle, what=str(log))
             for start in range(0, len(frames), stride):
                 chunk = frames[start:start + window]
                 if len(chunk) < window or not chunk[num_history_frames - 1]["roadblock_ids"]:

@@ -20,6 +20,8 @@ import numpy as np
 from shapely.geometry import LineString, Polygon
 from shapely.ops import unary_union
 
+from navsim_gmf.validation import reject_non_finite
+
 LANES_PER_DIRECTION = 2  # the connector rules (left from lane 0, right from the outer lane) assume 2
 INNER_LANE = 0
 OUTER_LANE = LANES_PER_DIRECTION - 1
@@ -66,6 +68,7 @@ class MapConfig:
     map_seed: int = 0  # seeds the curve amplitudes (the map is shared by all logs of a split)
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         if len(self.grid_size) != 2 or min(self.grid_size) < 1:
             raise ValueError(f"grid_size must be two positive ints, got {self.grid_size}")
         for name in ("block_length_m", "lane_width_m", "intersection_size_m", "sidewalk_width_m",

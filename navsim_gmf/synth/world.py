@@ -20,6 +20,7 @@ import numpy as np
 from navsim_gmf.synth.roadmap import (
     TURN_LEFT, TURN_RIGHT, TURN_STRAIGHT, MapConfig, RoadMap, build_road_map, offset_polyline,
 )
+from navsim_gmf.validation import reject_non_finite
 
 NAVSIM_FRAME_INTERVAL_S = 0.5  # NAVSIM logs are at 2 Hz
 PATH_RESAMPLE_M = 0.5  # route path resolution for interpolation and corridor projection
@@ -63,6 +64,7 @@ class ExpertConfig:
     command_lookahead_m: float = 40.0  # a turn this close ahead becomes the driving command
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         for name, value in vars(self).items():
             if value <= 0:
                 raise ValueError(f"{name} must be > 0, got {value}")
@@ -85,6 +87,7 @@ class WorldConfig:
     sim_dt_s: float = 0.1  # integration step; frames are every 0.5 s
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         for name in ("num_vehicles", "num_pedestrians", "num_static_objects"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0")

@@ -30,6 +30,8 @@ from navsim_gmf.synth.cameras import (
 from navsim_gmf.synth.lidar import LidarConfig, encode_pcd, scan
 from navsim_gmf.synth.roadmap import BOUNDARY_TYPE_DASHED, MAP_LOCATION_ORIGINS, RoadMap
 from navsim_gmf.synth.world import LogSimulation
+from navsim_gmf.atomic import atomic_write_bytes
+from navsim_gmf.validation import reject_non_finite
 
 FRAME_KEYS = ("token", "timestamp", "log_name", "scene_token", "map_location", "roadblock_ids",
               "traffic_lights", "ego2global_translation", "ego2global_rotation", "ego_dynamic_state",
@@ -60,6 +62,7 @@ class WriterConfig:
     write_lidar: bool = True
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         if self.map_location not in MAP_LOCATION_ORIGINS:
             raise ValueError(f"map_location must be one of {sorted(MAP_LOCATION_ORIGINS)}, got {self.map_location!r}")
         if self.annotation_radius_m <= 0:
@@ -235,8 +238,8 @@ def write_log(sim: LogSimulation, out_root: Path, split: str, log_name: str, log
             },
         })
     pkl = logs_dir / f"{log_name}.pkl"
-    with open(pkl, "wb") as handle:
-        pickle.dump(frames, handle, protocol=4)  # protocol 4: readable by NAVSIM's Python 3.9
+    # protocol 4: readable by NAVSIM's Python 3.9. Atomic: an interrupted run leaves no half pickle.
+    atomic_write_bytes(pkl, pickle.dumps(frames, protocol=4))
     return pkl
 
 

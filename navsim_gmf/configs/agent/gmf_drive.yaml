@@ -30,6 +30,9 @@ config:
       y_max: 32.0
       resolution: 0.25
       max_height: 100.0
+      min_height: -100.0
+      max_intensity: 255.0
+      max_ring: 255.0
       split_height: 0.2
       use_ground_plane: false
       hist_max_per_pixel: 5
@@ -227,12 +230,13 @@ config:
     output_width: 256
     map_range_m: 32.0
     target_pixel_size_m: 0.25
-    mode: front_crop
+    mode: transfuser
   planner:
     d_model: 256
     num_heads: 8
     d_ffn: 1024
     dropout: 0.1
+    attention_dropout: 0.0
     num_layers: 2
     num_modes: 20
     num_poses: 8
@@ -240,11 +244,17 @@ config:
     waypoint_embed_space: metric
     bev_channels: 64
     bev_range_m: 32.0
-    sampling_heads: 8
-    sampling_points: 4
+    bev_value: diffusiondrive
+    cls_prior_prob: 0.01
+    carry_query: false
+    ffn_residual: false
+    bev_sampling_norm: false
+    zero_init_film: false
+    sampling_heads: 1
+    sampling_points: 1
+    learn_offsets: false
     offset_init_radius_m: 1.0
-    learn_offsets: true
-    status_dim: 8
+    status_dim: 0
     diffusion:
       num_train_timesteps: 1000
       beta_start: 0.0001
@@ -256,6 +266,8 @@ config:
       truncation_timesteps: 50
       num_inference_steps: 2
       inference_start_timestep: 8
+      inference_schedule: diffusiondrive
+      inference_timestep_span: 20
       inference_noise_seed: 0
       x_min_m: -1.2
       x_max_m: 55.7
@@ -270,6 +282,7 @@ config:
     bev_semantic_weight: 14.0
     focal_alpha: 0.25
     focal_gamma: 2.0
+    trajectory_cls_reduction: mean
   optimizer:
     lr: 0.0001
     weight_decay: 0.0001
@@ -289,4 +302,6 @@ config:
     every_n_epochs: 1
   anchors_path: null
   use_builtin_anchors: false
+  plan_failure_policy: fallback
+  init_from: null
   allow_unsafe_pickle: false

@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from navsim_gmf.ops.scan import diagonal_scan, diagonal_scan_ref
+from navsim_gmf.validation import reject_non_finite
 
 PATTERN_RASTER = 0
 PATTERN_ZIGZAG = 1
@@ -72,6 +73,7 @@ class AwareSSMConfig:
     output_norm: bool = True
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         if int(self.expansion) != self.expansion or self.expansion < 1:
             raise ValueError(f"AwareSSMConfig.expansion must be an integer >= 1, got {self.expansion}")
         self.expansion = int(self.expansion)

@@ -33,6 +33,7 @@ from navsim_gmf.model.fusion.scan_orders import (
     sequences_to_grid,
     zigzag_order,
 )
+from navsim_gmf.validation import reject_non_finite
 
 PATH_IDENTITY = "identity"
 PATH_RASTER = "raster"
@@ -70,6 +71,7 @@ class BEVSSMConfig:
     residual: bool = True
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         self.paths = tuple(self.paths)
         if not self.paths:
             raise ValueError("BEVSSMConfig.paths must name at least one path")

@@ -14,6 +14,8 @@ from typing import Tuple
 import torch
 from torch import Tensor, nn
 
+from navsim_gmf.validation import reject_non_finite
+
 GATE_FORMS = ("centred", "residual", "plain")
 # The centred gate 2 * sigmoid(z) equals 1 at z = 0: identity at initialisation.
 CENTRED_GATE_SCALE = 2.0
@@ -37,6 +39,7 @@ class ChannelAttentionConfig:
     gate_init_std: float = 1e-2
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         if self.reduction < 1:
             raise ValueError(f"reduction must be >= 1, got {self.reduction}")
         if self.min_hidden < 1:

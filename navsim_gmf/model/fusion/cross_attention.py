@@ -19,6 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from navsim_gmf.validation import reject_non_finite
+
 GATE_MODES = ("residual", "convex")
 # Sine positional encoding: DETR's base wavelength, and the coordinate range [0, 2 pi] per axis.
 SINE_TEMPERATURE = 10000.0
@@ -83,25 +85,27 @@ def multi_head_attention(
     key: Tensor,
     value: Tensor,
     heads: int,
-    dropout_p: float = 0.0,
+    dropout: Optional[nn.Module] = None,
     return_weights: bool = False,
 ) -> Union[Tensor, Tuple[Tensor, Tensor]]:
     """Multi-head scaled dot-product attention computed in float32 (float64 stays float64).
 
     query (B, Lq, C), key / value (B, Lk, C) already projected; returns (B, Lq, C) in query's dtype,
     plus the post-softmax weights (B, heads, Lq, Lk) if ``return_weights`` (explicit path, which is
-    also :func:`multi_head_attention_ref`'s computation).
+    also :func:`multi_head_attention_ref`'s computation). ``dropout`` (an ``nn.Dropout`` module, so
+    every random draw belongs to a module) acts on the attention weights.
     """
     out_dtype = query.dtype
     dtype = torch.promote_types(query.dtype, torch.float32)
+    dropout_active = dropout is not None and dropout.training and dropout.p > 0
     with torch.autocast(device_type=query.device.type, enabled=False):
         q = _split_heads(query.to(dtype), heads)
         k = _split_heads(key.to(dtype), heads)
         v = _split_heads(value.to(dtype), heads)
-        if return_weights:
-            attended, weights = _explicit_attention(q, k, v, dropout_p)
+        if return_weights or dropout_active:
+            attended, weights = _explicit_attention(q, k, v, dropout if dropout_active else None)
         else:
-            attended = F.scaled_dot_product_attention(q, k, v, dropout_p=dropout_p)
+            attended = F.scaled_dot_product_attention(q, k, v)
     batch, _, length, head_dim = attended.shape
     merged = attended.transpose(1, 2).reshape(batch, length, heads * head_dim).to(out_dtype)
     if return_weights:
@@ -109,17 +113,17 @@ def multi_head_attention(
     return merged
 
 
-def _explicit_attention(q: Tensor, k: Tensor, v: Tensor, dropout_p: float) -> Tuple[Tensor, Tensor]:
+def _explicit_attention(q: Tensor, k: Tensor, v: Tensor, dropout: Optional[nn.Module]) -> Tuple[Tensor, Tensor]:
     scores = q @ k.transpose(-2, -1) / math.sqrt(q.shape[-1])
     weights = torch.softmax(scores, dim=-1)
-    attended = F.dropout(weights, p=dropout_p) @ v
+    attended = (weights if dropout is None else dropout(weights)) @ v
     return attended, weights
 
 
 def multi_head_attention_ref(query: Tensor, key: Tensor, value: Tensor, heads: int) -> Tensor:
     """Plain reference for :func:`multi_head_attention` without dropout (tests only)."""
     attended, _ = _explicit_attention(
-        _split_heads(query, heads), _split_heads(key, heads), _split_heads(value, heads), 0.0
+        _split_heads(query, heads), _split_heads(key, heads), _split_heads(value, heads), None
     )
     batch, _, length, head_dim = attended.shape
     return attended.transpose(1, 2).reshape(batch, length, heads * head_dim)
@@ -143,6 +147,7 @@ class CrossAttentionConfig:
     gate_mode: str = "residual"
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         if self.num_heads < 1:
             raise ValueError(f"num_heads must be >= 1, got {self.num_heads}")
         if self.token_height < 1 or self.token_width < 1:
@@ -182,6 +187,7 @@ class GatedCrossAttention(nn.Module):
         self.value_proj = nn.Linear(image_channels, channels)
         self.out_proj = nn.Linear(channels, channels)
         self.out_dropout = nn.Dropout(config.dropout)
+        self.attention_dropout = nn.Dropout(config.dropout)
         self.gate = nn.Linear(2 * channels, channels)
 
     def forward(
@@ -213,9 +219,8 @@ class GatedCrossAttention(nn.Module):
         query = self.query_proj(layer_norm_float32(self.query_norm, bev_tokens) + position)
         key = self.key_proj(image_tokens + self.key_position.to(image_tokens.dtype))
         value = self.value_proj(image_tokens)
-        dropout_p = self.config.dropout if self.training else 0.0
         result = multi_head_attention(
-            query, key, value, self.config.num_heads, dropout_p, return_weights=return_attention
+            query, key, value, self.config.num_heads, self.attention_dropout, return_weights=return_attention
         )
         attended_tokens, weights = result if return_attention else (result, None)
         attended = self.out_dropout(self.out_proj(attended_tokens))

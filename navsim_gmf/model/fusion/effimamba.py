@@ -33,6 +33,7 @@ from navsim_gmf.model.fusion.scan_orders import (
     inverse_order,
     sequences_to_grid,
 )
+from navsim_gmf.validation import reject_non_finite
 
 
 def _plain_ssm_config() -> AwareSSMConfig:
@@ -56,6 +57,7 @@ class EffiMambaConfig:
     se_min_hidden: int = 8
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         if self.ssm.direction_aware:
             raise ValueError(
                 "EffiMambaConfig.ssm.direction_aware must be False: the baseline scan is direction-agnostic"

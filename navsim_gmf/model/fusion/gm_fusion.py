@@ -32,6 +32,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from navsim_gmf.model.fusion.base import FusionStage
+from navsim_gmf.validation import reject_non_finite
 
 # Width axis of a (B, C, H, W) map: the c_effimamba canvas is laid out along it.
 WIDTH_DIM = 3
@@ -47,6 +48,7 @@ class GMFusionConfig:
     image_feedback: bool = True
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         if not isinstance(self.image_feedback, bool):
             raise ValueError(f"image_feedback must be a bool, got {self.image_feedback!r}")
 

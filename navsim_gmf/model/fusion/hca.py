@@ -23,6 +23,7 @@ from torch import Tensor, nn
 
 from navsim_gmf.model.fusion.cross_attention import layer_norm_float32
 from navsim_gmf.ops.deformable import GRID_SCALE, GRID_SHIFT, flatten_levels, ms_deform_attn
+from navsim_gmf.validation import reject_non_finite
 
 REFERENCE_PRIORS = ("bearing", "learned")
 VALUE_PROJECTIONS = ("auto", "before", "after")
@@ -76,6 +77,7 @@ class HCAConfig:
     value_projection: str = "auto"
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         if self.num_heads < 1:
             raise ValueError(f"num_heads must be >= 1, got {self.num_heads}")
         if self.num_points < 1:

@@ -30,6 +30,8 @@ from typing import Dict, Tuple
 import torch
 from torch import nn
 
+from navsim_gmf.validation import reject_non_finite
+
 # Each frequency group holds (distance sin, angle sin, distance cos, angle cos).
 CHANNELS_PER_FREQUENCY = 4
 DISTANCE_SIN_OFFSET = 0
@@ -72,6 +74,7 @@ class PolarPEConfig:
     gate_bias_init: float = 0.0
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         for name in ("x_range", "y_range"):
             low_high = tuple(getattr(self, name))
             if len(low_high) != 2 or not low_high[0] < low_high[1]:

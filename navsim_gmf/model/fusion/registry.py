@@ -37,6 +37,7 @@ from navsim_gmf.model.fusion.gm_fusion import (
 )
 from navsim_gmf.model.fusion.hca import HCAConfig, HierarchicalDeformableCrossAttention
 from navsim_gmf.model.fusion.self_attention import SelfAttentionFusion, SelfAttentionFusionConfig
+from navsim_gmf.validation import reject_non_finite
 
 FUSION_VARIANTS: Tuple[str, ...] = (
     "sa",
@@ -74,6 +75,7 @@ class FusionConfig:
     gm_fusion: GMFusionConfig = field(default_factory=GMFusionConfig)
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         if self.variant not in FUSION_VARIANTS:
             raise ValueError(f"variant must be one of {FUSION_VARIANTS}, got {self.variant!r}")
         for name in SWITCH_FIELDS:

@@ -1,10 +1,13 @@
 """The ``sa`` baseline fusion stage: TransFuser's GPT self-attention over pooled camera + LiDAR tokens.
 
 Behaviour follows NAVSIM v1.1's TransFuser (facts in docs/attention.md), written
-afresh: average-pool the camera map to 8 x 32 and the LiDAR map to 8 x 8 tokens, 1x1 conv both to a
-common width (TransFuser: the camera width, so the camera side is an identity), add a learned
-positional embedding, run a pre-LN GPT (2 layers, 4 heads, MLP x4, ReLU, dropout 0.1, final
-LayerNorm), split, 1x1 conv back, bilinear upsample and add residually into both branches.
+afresh: average-pool the camera map to 8 x 32 and the LiDAR map to 8 x 8 tokens, 1x1 conv the LiDAR
+tokens to the camera width (TransFuser's ``lidar_channel_to_img``, present at every stage even where
+the widths are equal), add a learned positional embedding, run a pre-LN GPT (2 layers, 4 heads,
+MLP x4, ReLU, dropout 0.1, final LayerNorm), split, 1x1 conv the LiDAR tokens back
+(``img_channel_to_lidar``), bilinear upsample and add residually into both branches. The camera
+tokens enter and leave the GPT unprojected, as TransFuser's; an ``embed_dim`` other than the camera
+width (our option) adds 1x1 convs on the camera side.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from navsim_gmf.model.fusion.cross_attention import layer_norm_float32, multi_head_attention
+from navsim_gmf.validation import reject_non_finite
 
 MLP_ACTIVATIONS = ("relu", "gelu")
 
@@ -41,12 +45,13 @@ class SelfAttentionFusionConfig:
     embedding_dropout: float = 0.1
     attention_dropout: float = 0.1
     residual_dropout: float = 0.1
-    # Token width (None: the camera width, as TransFuser; the camera 1x1 convs are then identities).
+    # Token width (None: the camera width, as TransFuser, whose camera tokens need no projection).
     embed_dim: Optional[int] = None
     # Std of the normal initialisation of every Linear (GPT's 0.02; biases zero, LayerNorm 1 / 0).
     init_std: float = 0.02
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         for name in ("image_token_height", "image_token_width", "lidar_token_height", "lidar_token_width",
                      "num_layers", "num_heads", "mlp_ratio"):
             if getattr(self, name) < 1:
@@ -70,15 +75,16 @@ class _SelfAttentionLayer(nn.Module):
     def __init__(self, width: int, heads: int, attention_dropout: float, residual_dropout: float) -> None:
         super().__init__()
         self.heads = heads
-        self.attention_dropout = attention_dropout
+        self.attention_dropout = nn.Dropout(attention_dropout)
         self.qkv = nn.Linear(width, 3 * width)
         self.proj = nn.Linear(width, width)
         self.residual_dropout = nn.Dropout(residual_dropout)
 
     def forward(self, x: Tensor, return_weights: bool = False) -> Union[Tensor, Tuple[Tensor, Tensor]]:
         query, key, value = self.qkv(x).chunk(3, dim=-1)
-        dropout_p = self.attention_dropout if self.training else 0.0
-        result = multi_head_attention(query, key, value, self.heads, dropout_p, return_weights=return_weights)
+        result = multi_head_attention(
+            query, key, value, self.heads, self.attention_dropout, return_weights=return_weights
+        )
         attended, weights = result if return_weights else (result, None)
         out = self.residual_dropout(self.proj(attended))
         return (out, weights) if return_weights else out
@@ -110,8 +116,8 @@ class _GPTBlock(nn.Module):
         return (x, weights) if return_weights else x
 
 
-def _projection(in_channels: int, out_channels: int) -> nn.Module:
-    # TransFuser projects only where widths differ; an identity keeps its camera path exact.
+def _camera_projection(in_channels: int, out_channels: int) -> nn.Module:
+    # TransFuser's camera tokens enter and leave the GPT as they are: an identity at its widths.
     if in_channels == out_channels:
         return nn.Identity()
     return nn.Conv2d(in_channels, out_channels, kernel_size=1)
@@ -140,10 +146,11 @@ class SelfAttentionFusion(nn.Module):
         self.width = width
         self.image_tokens = config.image_token_height * config.image_token_width
         self.lidar_tokens = config.lidar_token_height * config.lidar_token_width
-        self.image_in = _projection(image_channels, width)
-        self.lidar_in = _projection(lidar_channels, width)
-        self.image_out = _projection(width, image_channels)
-        self.lidar_out = _projection(width, lidar_channels)
+        self.image_in = _camera_projection(image_channels, width)
+        self.image_out = _camera_projection(width, image_channels)
+        # TransFuser's lidar_channel_to_img / img_channel_to_lidar: 1x1 convs at every stage.
+        self.lidar_in = nn.Conv2d(lidar_channels, width, kernel_size=1)
+        self.lidar_out = nn.Conv2d(width, lidar_channels, kernel_size=1)
         self.position = nn.Parameter(torch.zeros(1, self.image_tokens + self.lidar_tokens, width))
         self.embedding_dropout = nn.Dropout(config.embedding_dropout)
         self.blocks = nn.ModuleList(_GPTBlock(width, config) for _ in range(config.num_layers))

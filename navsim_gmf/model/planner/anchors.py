@@ -12,11 +12,13 @@ from __future__ import annotations
 import gzip
 import os
 import pickle
-import tempfile
 from pathlib import Path
 from typing import Optional, Union
 
 import numpy as np
+
+from navsim_gmf.atomic import atomic_path
+from navsim_gmf.safe_pickle import UnsafePickleError, safe_load
 
 # Waypoints per trajectory and their spacing: NAVSIM's default 4 s horizon at 2 Hz.
 DEFAULT_NUM_POSES = 8
@@ -145,24 +147,14 @@ def validate_anchors(anchors: np.ndarray, num_poses: Optional[int] = None) -> np
 
 
 def save_anchors(path: PathLike, anchors: np.ndarray) -> None:
-    """Write anchors as ``.npy`` atomically: a temp file in the same folder, then ``os.replace``.
-
-    A crash or error mid-write leaves any previous file untouched and no partial file behind.
-    """
+    """Write anchors as ``.npy`` atomically (a temp file in the same folder, then a rename), with the
+    permissions a plain write would give: an error mid-write leaves any previous file untouched."""
     arr = validate_anchors(anchors)
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=str(target.parent))
-    try:
-        with os.fdopen(fd, "wb") as handle:
+    with atomic_path(path) as temporary:
+        with open(temporary, "wb") as handle:
             np.save(handle, arr, allow_pickle=False)
             handle.flush()
             os.fsync(handle.fileno())
-        os.replace(tmp_name, target)
-    except BaseException:
-        if os.path.exists(tmp_name):
-            os.unlink(tmp_name)
-        raise
 
 
 def load_anchors(path: PathLike, num_poses: Optional[int] = None) -> np.ndarray:
@@ -176,7 +168,7 @@ def load_anchors(path: PathLike, num_poses: Optional[int] = None) -> np.ndarray:
         raise FileNotFoundError(f"anchor file not found: {target}")
     try:
         arr = np.load(target, allow_pickle=False)
-    except (ValueError, OSError) as error:
+    except (ValueError, OSError, EOFError) as error:  # EOFError: an empty file
         raise ValueError(f"anchor file {target} is not a readable .npy array: {error}") from error
     try:
         return validate_anchors(arr, num_poses=num_poses)
@@ -223,13 +215,20 @@ def kinematic_anchor_set(
     return anchors.astype(np.float32)
 
 
-def _load_cache_pickle(path: Path) -> dict:
-    # Same format as NAVSIM's dataset cache: a gzip-compressed pickle of a dict of tensors.
-    with gzip.open(path, "rb") as handle:
-        return pickle.load(handle)
+def _load_cache_pickle(path: Path, allow_unsafe_pickle: bool = False) -> dict:
+    # NAVSIM's dataset cache: a gzip-compressed pickle of a dict of tensors, read without running code.
+    try:
+        with gzip.open(path, "rb") as handle:
+            return safe_load(handle, what=str(path), allow_unsafe_pickle=allow_unsafe_pickle)
+    except UnsafePickleError:
+        raise
+    except (OSError, EOFError, pickle.UnpicklingError, ValueError) as error:
+        raise ValueError(f"cache file {path} is unreadable (truncated or not a gzip pickle): {error}") from error
 
 
-def trajectories_from_cache(cache_dir: PathLike, target_name: str = DEFAULT_TARGET_NAME) -> np.ndarray:
+def trajectories_from_cache(
+    cache_dir: PathLike, target_name: str = DEFAULT_TARGET_NAME, allow_unsafe_pickle: bool = False
+) -> np.ndarray:
     """Stack the ``"trajectory"`` targets of a NAVSIM dataset cache.
 
     Reads ``<cache_dir>/<log>/<token>/<target_name>.gz`` (as written by ``run_dataset_caching.py``).
@@ -247,7 +246,7 @@ def trajectories_from_cache(cache_dir: PathLike, target_name: str = DEFAULT_TARG
         raise FileNotFoundError(f"no '{target_name}{CACHE_SUFFIX}' files under {root}/<log>/<token>/")
     trajectories = []
     for file in files:
-        data = _load_cache_pickle(file)
+        data = _load_cache_pickle(file, allow_unsafe_pickle)
         if not isinstance(data, dict) or TRAJECTORY_KEY not in data:
             raise ValueError(f"{file} has no '{TRAJECTORY_KEY}' entry")
         value = data[TRAJECTORY_KEY]

@@ -1,9 +1,9 @@
-"""DiffusionDrive-style truncated-diffusion trajectory decoder.
+"""DiffusionDrive's truncated-diffusion trajectory decoder.
 
 Shapes: B batch, K modes (anchors), P waypoints, D ``d_model``, A agent queries, E ego tokens.
 
 ``TruncatedDiffusionPlanner.forward(ego_query (B, 1, D), agent_queries (B, A, D),
-bev_map (B, C_bev, H, W), status (B, S) or None)`` returns
+bev_map (B, C_bev, H, W), bev_tokens (B, D, h, w), status (B, S) or None)`` returns
 
 - ``"trajectory"`` (B, P, 3): x, y (m), heading (rad) of the highest-scoring mode of the last layer;
 - ``"mode_trajectories"`` (B, L, K, P, 3): every layer's every mode;
@@ -12,6 +12,12 @@ bev_map (B, C_bev, H, W), status (B, S) or None)`` returns
 
 In training mode the anchors are noised at one t in [0, T_trunc) per sample and decoded once; in
 eval mode they are noised at a small t and denoised by a few DDIM steps. Targets are never needed.
+
+Every default is DiffusionDrive's (hustvl/DiffusionDrive ``transfuser_model_v2.py``, read fact by
+fact; docs/planner.md): the BEV value map, the layer order, norms, residuals, dropouts, heads and
+their initialisation. Our additions are switches that are off by default (``carry_query``,
+``ffn_residual``, ``bev_sampling_norm``, ``zero_init_film``, learned sampling offsets with several
+heads and points, ``status_dim``); docs/design_choices.md lists them.
 
 The BEV map's convention (docs/contributing.md): rows = x (row 0 behind, x = -R), columns = y
 (column 0 right, y = -R), covering [-R, R] metres on both axes.
@@ -22,66 +28,99 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from navsim_gmf.model.heads import Float32LayerNorm, Float32MultiheadAttention, float32_or_wider
+from navsim_gmf.model.heads import Float32LayerNorm, Float32MultiheadAttention, clones, float32_or_wider
 from navsim_gmf.model.planner.diffusion import DiffusionConfig, TruncatedDiffusion
+from navsim_gmf.validation import reject_non_finite
 
 XY_DIMS = 2
 POSE_DIMS = 3  # x, y, heading
 # Sine embeddings: frequency base (as Transformer / DETR) and the phase scale applied to the
-# normalised coordinates in [-1, 1], so the lowest frequency spans about one period over the range.
+# coordinates, so the finest period is 1 unit (1 m for metric waypoints).
 SINE_TEMPERATURE = 10000.0
 SINE_SCALE = 2.0 * math.pi
 # Half the channels of a sinusoidal embedding are sines, half cosines.
 SIN_COS = 2
+# The timestep embedding's frequency step divides by (dim / 2 - 1).
+MIN_TIMESTEP_EMBED_DIM = 4
 WAYPOINT_EMBED_SPACES = ("metric", "normalised")
+# "diffusiondrive": the neck's BEV tokens upsampled and concatenated with the FPN map, then a
+# per-cell Linear-ReLU-LayerNorm to d_model. "fpn": the FPN map alone through a 1x1 conv (ablation).
+BEV_VALUE_DIFFUSIONDRIVE, BEV_VALUE_FPN = "diffusiondrive", "fpn"
+BEV_VALUE_MODES = (BEV_VALUE_DIFFUSIONDRIVE, BEV_VALUE_FPN)
+# Hidden width of the timestep MLP, in multiples of d_model (DiffusionDrive: d_model * 4).
+TIME_MLP_EXPANSION = 4
+# Hidden Linear-ReLU-LayerNorm blocks of the classification branch, and hidden Linear-ReLU layers of
+# the regression branch (DiffusionDrive's plan_cls_branch / plan_reg_branch).
+CLS_HIDDEN_BLOCKS = 2
+REG_HIDDEN_LAYERS = 2
+CONV3_PADDING = 1
 
 
 @dataclass
 class PlannerConfig:
-    """Truncated-diffusion planner (decoder) configuration."""
+    """Truncated-diffusion planner (decoder) configuration; defaults are DiffusionDrive's."""
 
     # Width of the trajectory queries; 256 as DiffusionDrive / TransFuser (must equal the neck's).
     d_model: int = 256
     # Heads of the agent / ego cross-attention.
     num_heads: int = 8
-    # FFN width of each decoder layer and hidden width of the timestep MLP.
+    # FFN width of each decoder layer.
     d_ffn: int = 1024
+    # Dropout on the residual branches of the BEV sampling, the agent and the ego attention (0.1 each
+    # in DiffusionDrive; its FFN has none).
     dropout: float = 0.1
+    # Dropout on the attention weights of the agent / ego attention (DiffusionDrive: tf_dropout = 0).
+    attention_dropout: float = 0.0
     # Cascade depth; 2 as DiffusionDrive (every layer supervised).
     num_layers: int = 2
     # K anchors and P waypoints; checked against the anchors given to the planner.
     num_modes: int = 20
     num_poses: int = 8
-    # Channels of the sine embedding of one waypoint (half for x, half for y); 64 as DiffusionDrive.
+    # Channels of the sine embedding of one waypoint (half for y, half for x); 64 as DiffusionDrive.
     waypoint_embed_dim: int = 64
     # Coordinates the waypoint sine embedding sees: "metric" (metres, as DiffusionDrive, whose finest
     # period is 1 m) or "normalised" (the [-1, 1] diffusion space, finest period about 28 m: too
     # coarse to tell waypoints a metre apart; kept for ablation, see docs/planner.md).
     waypoint_embed_space: str = "metric"
-    # Channels of the FPN BEV map (lifted to d_model by a 1x1 conv) and its metric half-extent (m).
+    # Channels of the FPN BEV map and its metric half-extent (m).
     bev_channels: int = 64
     bev_range_m: float = 32.0
-    # Deformable BEV sampling: heads, sampled points around each waypoint, and the radius (m) of the
-    # initial ring of offsets (points start spread around the waypoint rather than on it).
-    sampling_heads: int = 8
-    sampling_points: int = 4
+    # The BEV value map the decoder samples: one of BEV_VALUE_MODES.
+    bev_value: str = BEV_VALUE_DIFFUSIONDRIVE
+    # Prior probability of every mode at init: the classification bias starts at -log((1 - p) / p)
+    # (DiffusionDrive: 0.01, RetinaNet's prior).
+    cls_prior_prob: float = 0.01
+    # --- our additions, all off by default (DiffusionDrive has none of them) -----------------------
+    # Feed each cascade layer the previous layer's query (DiffusionDrive feeds every layer the same
+    # anchor embedding and only passes the refined points on).
+    carry_query: bool = False
+    # Residual around the FFN (DiffusionDrive: LayerNorm(FFN(q)), no residual).
+    ffn_residual: bool = False
+    # LayerNorm after the BEV sampling residual (DiffusionDrive has none there).
+    bev_sampling_norm: bool = False
+    # Start the timestep FiLM as the identity (zero last layer); DiffusionDrive keeps nn.Linear's init.
+    zero_init_film: bool = False
+    # BEV sampling: heads (channel groups with their own weights), sampled points per waypoint, and
+    # learned metric offsets starting on a ring of offset_init_radius_m around the waypoint.
+    # DiffusionDrive samples once at each waypoint: 1 head, 1 point, no offsets.
+    sampling_heads: int = 1
+    sampling_points: int = 1
+    learn_offsets: bool = False
     offset_init_radius_m: float = 1.0
-    # False: no learned offsets, sample exactly at the waypoints (DiffusionDrive's point sampler when
-    # also sampling_heads = 1 and sampling_points = 1), for ablation.
-    learn_offsets: bool = True
     # Status vector added as a second ego token (driving command reaches the planner directly);
-    # 0 disables it and the planner takes the ego query only.
-    status_dim: int = 8
+    # 0 (DiffusionDrive) disables it and the planner takes the ego query only.
+    status_dim: int = 0
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         for name in ("d_model", "num_heads", "d_ffn", "num_layers", "num_modes", "num_poses",
                      "waypoint_embed_dim", "bev_channels", "sampling_heads", "sampling_points"):
             if getattr(self, name) < 1:
@@ -92,19 +131,24 @@ class PlannerConfig:
             raise ValueError(f"d_model ({self.d_model}) must be divisible by num_heads ({self.num_heads})")
         if self.d_model % self.sampling_heads != 0:
             raise ValueError(f"d_model ({self.d_model}) must be divisible by sampling_heads ({self.sampling_heads})")
-        if self.d_model % SIN_COS != 0:
-            raise ValueError(f"d_model must be even (sinusoidal timestep embedding), got {self.d_model}")
+        if self.d_model % SIN_COS != 0 or self.d_model < MIN_TIMESTEP_EMBED_DIM:
+            raise ValueError(f"d_model must be even and >= {MIN_TIMESTEP_EMBED_DIM} (sinusoidal timestep embedding), got {self.d_model}")
         if self.waypoint_embed_dim % (XY_DIMS * SIN_COS) != 0:
             raise ValueError(f"waypoint_embed_dim must be divisible by 4, got {self.waypoint_embed_dim}")
         if self.waypoint_embed_space not in WAYPOINT_EMBED_SPACES:
             raise ValueError(f"waypoint_embed_space must be one of {WAYPOINT_EMBED_SPACES}, got {self.waypoint_embed_space!r}")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
-        if self.bev_range_m <= 0:
+        if self.bev_value not in BEV_VALUE_MODES:
+            raise ValueError(f"bev_value must be one of {BEV_VALUE_MODES}, got {self.bev_value!r}")
+        for name in ("dropout", "attention_dropout"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
+        if not 0.0 < self.cls_prior_prob < 1.0:
+            raise ValueError(f"cls_prior_prob must be in (0, 1), got {self.cls_prior_prob}")
+        if not self.bev_range_m > 0:
             raise ValueError(f"bev_range_m must be > 0, got {self.bev_range_m}")
         if not self.learn_offsets and self.sampling_points != 1:
             raise ValueError(f"sampling_points must be 1 when learn_offsets is False, got {self.sampling_points}")
-        if self.offset_init_radius_m < 0:
+        if not self.offset_init_radius_m >= 0:
             raise ValueError(f"offset_init_radius_m must be >= 0, got {self.offset_init_radius_m}")
         if isinstance(self.diffusion, Mapping):  # Hydra/OmegaConf may hand a plain mapping
             self.diffusion = DiffusionConfig(**self.diffusion)
@@ -114,7 +158,12 @@ class PlannerConfig:
 # Embeddings
 # ----------------------------------------------------------------------------------------------
 def sine_embedding(coords: torch.Tensor, channels_per_coord: int) -> torch.Tensor:
-    """(..., C) coordinates -> (..., C * channels_per_coord) float32 sine/cosine features (interleaved)."""
+    """(..., C) coordinates -> (..., C * channels_per_coord) float32 sine/cosine features.
+
+    Per coordinate, channel pairs (2i, 2i + 1) share the frequency 1 / T^(2i / channels) and hold
+    (sin, cos) of ``2 pi * coord`` times it (DAB-DETR's embedding); coordinates are concatenated in
+    the order given.
+    """
     coords = coords.float()
     index = torch.arange(channels_per_coord, device=coords.device, dtype=torch.float32)
     freqs = SINE_TEMPERATURE ** (SIN_COS * torch.div(index, SIN_COS, rounding_mode="floor") / channels_per_coord)
@@ -123,14 +172,23 @@ def sine_embedding(coords: torch.Tensor, channels_per_coord: int) -> torch.Tenso
     return embed.flatten(-2)
 
 
+def waypoint_embedding(points: torch.Tensor, embed_dim: int) -> torch.Tensor:
+    """(..., 2) waypoints (x, y) -> (..., embed_dim) sine features, y's half first (DiffusionDrive's
+    ``gen_sineembed_for_position`` order, so imported weights see the layout they were trained on)."""
+    return sine_embedding(points.flip(-1), embed_dim // XY_DIMS)
+
+
 def timestep_embedding(timesteps: torch.Tensor, dim: int) -> torch.Tensor:
-    """(B,) integer timesteps -> (B, dim) float32 sinusoidal embedding (DDPM's)."""
+    """(B,) integer timesteps -> (B, dim) float32 sinusoidal embedding.
+
+    Frequencies exp(-ln(T) i / (dim/2 - 1)) for i < dim/2, sines then cosines: DiffusionDrive's
+    ``SinusoidalPosEmb`` (diffusion policy's), whose lowest frequency is exactly 1 / T.
+    """
     half = dim // SIN_COS
-    freqs = torch.exp(
-        -math.log(SINE_TEMPERATURE) * torch.arange(half, device=timesteps.device, dtype=torch.float32) / half
-    )
-    args = timesteps.float()[:, None] * freqs[None]
-    return torch.cat([args.sin(), args.cos()], dim=-1)
+    step = math.log(SINE_TEMPERATURE) / (half - 1)
+    freqs = torch.exp(torch.arange(half, device=timesteps.device) * -step)
+    args = timesteps[:, None] * freqs[None, :]
+    return torch.cat([args.sin(), args.cos()], dim=-1).float()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -182,30 +240,71 @@ def bev_bilinear_sample_ref(value: torch.Tensor, points_m: torch.Tensor, range_m
     return out
 
 
+class PlannerBEVValue(nn.Module):
+    """The BEV map the decoder layers sample, (B, D, H, W).
+
+    "diffusiondrive": the neck's BEV tokens (B, D, h, w) are upsampled bilinearly to the FPN map's
+    (H, W), concatenated in front of it, and each cell goes through Linear(D + C_bev, D)-ReLU-LayerNorm,
+    so the planner sees both the fused 8 x 8 context and the 64 x 64 FPN detail. "fpn": a 1x1 conv of
+    the FPN map alone.
+    """
+
+    def __init__(self, config: PlannerConfig) -> None:
+        super().__init__()
+        self.mode = config.bev_value
+        d_model = config.d_model
+        if self.mode == BEV_VALUE_DIFFUSIONDRIVE:
+            self.proj = nn.Sequential(
+                nn.Linear(d_model + config.bev_channels, d_model), nn.ReLU(inplace=True), Float32LayerNorm(d_model)
+            )
+        else:
+            self.proj = nn.Conv2d(config.bev_channels, d_model, kernel_size=1)
+
+    def forward(self, bev_map: torch.Tensor, bev_tokens: Optional[torch.Tensor]) -> torch.Tensor:
+        """bev_map (B, C_bev, H, W), bev_tokens (B, D, h, w) (unused in "fpn" mode) -> (B, D, H, W)."""
+        if self.mode == BEV_VALUE_FPN:
+            return self.proj(bev_map)
+        if bev_tokens is None:
+            raise ValueError("planner.bev_value='diffusiondrive' needs the neck's bev_tokens (B, D, h, w)")
+        height, width = bev_map.shape[-2:]
+        tokens = F.interpolate(bev_tokens, size=(height, width), mode="bilinear", align_corners=False)
+        cells = torch.cat([tokens.to(bev_map.dtype), bev_map], dim=1).flatten(2).transpose(1, 2)
+        return self.proj(cells).transpose(1, 2).reshape(bev_map.shape[0], -1, height, width)
+
+
 class TrajectoryBEVSampler(nn.Module):
-    """Deformable sampling of the BEV map around each mode's waypoints.
+    """Sampling of the BEV map at each mode's waypoints, mixed by softmax weights from the query.
 
-    For every mode query, ``sampling_heads`` heads each look at ``sampling_points`` learned offsets
-    (metres) around each of the P waypoints; the P * points samples of a head are mixed by softmax
-    weights (float32) predicted from the query. DiffusionDrive samples only at the waypoints; that is
-    ``learn_offsets=False, sampling_heads=1, sampling_points=1``.
+    DiffusionDrive's ``GridSampleCrossBEVAttention``: a per-layer value projection (3x3 conv + ReLU),
+    bilinear samples at the P waypoints, softmax weights over them (float32, zero-initialised so the
+    mix starts uniform), an output projection (Xavier init). With ``sampling_heads`` > 1 the channels
+    split into groups with weights of their own; with ``learn_offsets`` each head also looks at
+    ``sampling_points`` learned offsets (metres) around each waypoint (our ablations).
 
-    query (B, K, D), points_m (B, K, P, 2), value (B, D, H, W) -> (B, K, D).
+    ``project_value(bev_value (B, D, H, W)) -> (B, D, H, W)`` depends on the map alone, so a caller
+    denoising several times computes it once; ``forward(query (B, K, D), points_m (B, K, P, 2),
+    value (B, D, H, W) projected) -> (B, K, D)`` (before dropout and residual).
     """
 
     def __init__(self, config: PlannerConfig) -> None:
         super().__init__()
         self.config = config
         heads, points, poses = config.sampling_heads, config.sampling_points, config.num_poses
-        self.offsets = nn.Linear(config.d_model, poses * heads * points * XY_DIMS) if config.learn_offsets else None
-        self.weights = nn.Linear(config.d_model, heads * poses * points)
-        self.output_proj = nn.Linear(config.d_model, config.d_model)
+        d_model = config.d_model
+        self.value_proj = nn.Sequential(
+            nn.Conv2d(d_model, d_model, kernel_size=3, padding=CONV3_PADDING), nn.ReLU(inplace=True)
+        )
+        self.offsets = nn.Linear(d_model, poses * heads * points * XY_DIMS) if config.learn_offsets else None
+        self.weights = nn.Linear(d_model, heads * poses * points)
+        self.output_proj = nn.Linear(d_model, d_model)
         self._reset_parameters()
 
     def _reset_parameters(self) -> None:
         # Uniform mixing weights at the start: every sample contributes equally.
         nn.init.zeros_(self.weights.weight)
         nn.init.zeros_(self.weights.bias)
+        nn.init.xavier_uniform_(self.output_proj.weight)
+        nn.init.zeros_(self.output_proj.bias)
         if self.offsets is None:
             return
         cfg = self.config
@@ -220,6 +319,9 @@ class TrajectoryBEVSampler(nn.Module):
         bias = ring[None].expand(cfg.num_poses, -1, -1, -1)
         with torch.no_grad():
             self.offsets.bias.copy_(bias.reshape(-1))
+
+    def project_value(self, bev_value: torch.Tensor) -> torch.Tensor:  # noqa: D102
+        return self.value_proj(bev_value)
 
     def sampling_locations(self, query: torch.Tensor, points_m: torch.Tensor) -> torch.Tensor:
         """(B, K, D), (B, K, P, 2) -> (B, K, heads, P * points, 2) metric sampling locations."""
@@ -253,15 +355,44 @@ class TrajectoryBEVSampler(nn.Module):
         return self.output_proj(mixed)
 
 
+def classification_branch(d_model: int, prior_prob: float) -> nn.Sequential:
+    """(..., D) -> (..., 1) mode logit: (Linear-ReLU-LayerNorm) x 2, Linear; bias from the prior."""
+    layers: List[nn.Module] = []
+    for _ in range(CLS_HIDDEN_BLOCKS):
+        layers += [nn.Linear(d_model, d_model), nn.ReLU(inplace=True), Float32LayerNorm(d_model)]
+    layers.append(nn.Linear(d_model, 1))
+    head = nn.Sequential(*layers)
+    nn.init.constant_(head[-1].bias, -math.log((1.0 - prior_prob) / prior_prob))
+    return head
+
+
+def regression_branch(d_model: int, num_poses: int) -> nn.Sequential:
+    """(..., D) -> (..., P * 3) pose offsets and raw headings: (Linear-ReLU) x 2, Linear."""
+    layers: List[nn.Module] = []
+    for _ in range(REG_HIDDEN_LAYERS):
+        layers += [nn.Linear(d_model, d_model), nn.ReLU()]
+    layers.append(nn.Linear(d_model, num_poses * POSE_DIMS))
+    return nn.Sequential(*layers)
+
+
 # ----------------------------------------------------------------------------------------------
 # Decoder layer
 # ----------------------------------------------------------------------------------------------
 class TrajectoryDecoderLayer(nn.Module):
     """BEV sampling -> agent cross-attention -> ego cross-attention -> FFN -> timestep FiLM -> heads.
 
-    forward(query (B, K, D), points_m (B, K, P, 2), bev_value (B, D, H, W), agent_memory (B, A, D),
-    ego_memory (B, E, D), time_embed (B, D)) -> (query (B, K, D), trajectories (B, K, P, 3) metric,
-    logits (B, K)). Predicted x, y = input points + predicted metric offsets; heading = tanh * pi.
+    DiffusionDrive's order and norms::
+
+        q = q + drop(bev_sampling(q))                 (LayerNorm after it if bev_sampling_norm)
+        q = LN(q + drop(agent_attention(q)))
+        q = LN(q + drop(ego_attention(q)))
+        q = LN(FFN(q))                                (LN(q + FFN(q)) if ffn_residual)
+        q = q * (1 + scale(t)) + shift(t)
+        logit = cls(q); x, y = points + reg(q)[:2]; heading = tanh(reg(q)[2]) * pi
+
+    forward(query (B, K, D), points_m (B, K, P, 2), value (B, D, H, W) projected by
+    ``bev_sampler.project_value``, agent_memory (B, A, D), ego_memory (B, E, D), time_embed (B, D))
+    -> (query (B, K, D), trajectories (B, K, P, 3) metric, logits (B, K)).
     """
 
     def __init__(self, config: PlannerConfig) -> None:
@@ -269,37 +400,40 @@ class TrajectoryDecoderLayer(nn.Module):
         d_model, cfg = config.d_model, config
         self.config = config
         self.bev_sampler = TrajectoryBEVSampler(config)
-        self.agent_attention = Float32MultiheadAttention(d_model, cfg.num_heads, cfg.dropout)
-        self.ego_attention = Float32MultiheadAttention(d_model, cfg.num_heads, cfg.dropout)
-        self.ffn = nn.Sequential(
-            nn.Linear(d_model, cfg.d_ffn), nn.ReLU(), nn.Dropout(cfg.dropout), nn.Linear(cfg.d_ffn, d_model)
-        )
-        self.norms = nn.ModuleList(Float32LayerNorm(d_model) for _ in range(4))
-        self.dropout = nn.Dropout(cfg.dropout)
+        self.bev_dropout = nn.Dropout(cfg.dropout)
+        self.bev_norm = Float32LayerNorm(d_model) if cfg.bev_sampling_norm else None
+        self.agent_attention = Float32MultiheadAttention(d_model, cfg.num_heads, cfg.attention_dropout)
+        self.agent_dropout = nn.Dropout(cfg.dropout)
+        self.agent_norm = Float32LayerNorm(d_model)
+        self.ego_attention = Float32MultiheadAttention(d_model, cfg.num_heads, cfg.attention_dropout)
+        self.ego_dropout = nn.Dropout(cfg.dropout)
+        self.ego_norm = Float32LayerNorm(d_model)
+        self.ffn = nn.Sequential(nn.Linear(d_model, cfg.d_ffn), nn.ReLU(), nn.Linear(cfg.d_ffn, d_model))
+        self.ffn_norm = Float32LayerNorm(d_model)
         self.film = nn.Sequential(nn.Mish(), nn.Linear(d_model, SIN_COS * d_model))
-        self.cls_head = nn.Sequential(nn.Linear(d_model, d_model), nn.ReLU(), nn.Linear(d_model, 1))
-        self.reg_head = nn.Sequential(
-            nn.Linear(d_model, d_model), nn.ReLU(), nn.Linear(d_model, cfg.num_poses * POSE_DIMS)
-        )
-        # FiLM starts as the identity so the untrained timestep signal does not scramble the queries.
-        nn.init.zeros_(self.film[-1].weight)
-        nn.init.zeros_(self.film[-1].bias)
+        if cfg.zero_init_film:
+            nn.init.zeros_(self.film[-1].weight)
+            nn.init.zeros_(self.film[-1].bias)
+        self.cls_head = classification_branch(d_model, cfg.cls_prior_prob)
+        self.reg_head = regression_branch(d_model, cfg.num_poses)
 
     def forward(
         self,
         query: torch.Tensor,
         points_m: torch.Tensor,
-        bev_value: torch.Tensor,
+        value: torch.Tensor,
         agent_memory: torch.Tensor,
         ego_memory: torch.Tensor,
         time_embed: torch.Tensor,
     ) -> "tuple[torch.Tensor, torch.Tensor, torch.Tensor]":
         """See the class docstring."""
-        norm_bev, norm_agent, norm_ego, norm_ffn = self.norms
-        query = norm_bev(query + self.dropout(self.bev_sampler(query, points_m, bev_value)))
-        query = norm_agent(query + self.dropout(self.agent_attention(query, agent_memory, agent_memory)))
-        query = norm_ego(query + self.dropout(self.ego_attention(query, ego_memory, ego_memory)))
-        query = norm_ffn(query + self.dropout(self.ffn(query)))
+        query = query + self.bev_dropout(self.bev_sampler(query, points_m, value))
+        if self.bev_norm is not None:
+            query = self.bev_norm(query)
+        query = self.agent_norm(query + self.agent_dropout(self.agent_attention(query, agent_memory, agent_memory)))
+        query = self.ego_norm(query + self.ego_dropout(self.ego_attention(query, ego_memory, ego_memory)))
+        ffn = self.ffn(query)
+        query = self.ffn_norm(query + ffn if self.config.ffn_residual else ffn)
         scale, shift = self.film(time_embed).chunk(SIN_COS, dim=-1)
         query = query * (1.0 + scale[:, None]) + shift[:, None]
         logits = self.cls_head(query).squeeze(-1).float()
@@ -333,13 +467,17 @@ class TruncatedDiffusionPlanner(nn.Module):
         self.diffusion = TruncatedDiffusion(config.diffusion)
         self.register_buffer("anchors", anchors.detach().float().clone(), persistent=True)
         d_model = config.d_model
-        self.bev_proj = nn.Conv2d(config.bev_channels, d_model, kernel_size=1)
+        self.bev_value = PlannerBEVValue(config)
         self.trajectory_embed = nn.Sequential(
-            nn.Linear(config.num_poses * config.waypoint_embed_dim, d_model), nn.ReLU(), nn.Linear(d_model, d_model)
+            nn.Linear(config.num_poses * config.waypoint_embed_dim, d_model),
+            nn.ReLU(inplace=True),
+            Float32LayerNorm(d_model),
+            nn.Linear(d_model, d_model),
         )
-        self.time_mlp = nn.Sequential(nn.Linear(d_model, config.d_ffn), nn.Mish(), nn.Linear(config.d_ffn, d_model))
+        time_hidden = TIME_MLP_EXPANSION * d_model
+        self.time_mlp = nn.Sequential(nn.Linear(d_model, time_hidden), nn.Mish(), nn.Linear(time_hidden, d_model))
         self.status_encoding = nn.Linear(config.status_dim, d_model) if config.status_dim > 0 else None
-        self.layers = nn.ModuleList(TrajectoryDecoderLayer(config) for _ in range(config.num_layers))
+        self.layers = clones(TrajectoryDecoderLayer(config), config.num_layers)
 
     # -- pieces ------------------------------------------------------------------------------------
     def _ego_memory(self, ego_query: torch.Tensor, status: Optional[torch.Tensor]) -> torch.Tensor:
@@ -352,11 +490,16 @@ class TruncatedDiffusionPlanner(nn.Module):
         status_token = self.status_encoding(status)[:, None].to(ego_query.dtype)
         return torch.cat([ego_query, status_token], dim=1)
 
+    def layer_values(self, bev_map: torch.Tensor, bev_tokens: Optional[torch.Tensor]) -> List[torch.Tensor]:
+        """Each layer's projected BEV value map, (B, D, H, W) each: computed once per forward."""
+        shared = self.bev_value(bev_map, bev_tokens)
+        return [layer.bev_sampler.project_value(shared) for layer in self.layers]
+
     def decode(
         self,
         noisy_norm: torch.Tensor,
         timesteps: torch.Tensor,
-        bev_value: torch.Tensor,
+        values: Sequence[torch.Tensor],
         agent_memory: torch.Tensor,
         ego_memory: torch.Tensor,
     ) -> "tuple[torch.Tensor, torch.Tensor]":
@@ -364,21 +507,25 @@ class TruncatedDiffusionPlanner(nn.Module):
 
         :param noisy_norm: (B, K, P, 2) clipped normalised noisy trajectories.
         :param timesteps: (B,) int64 diffusion timesteps.
+        :param values: :meth:`layer_values`.
         :return: mode_trajectories (B, L, K, P, 3) metric, mode_logits (B, L, K).
         """
         cfg = self.config
         batch, modes = noisy_norm.shape[:2]
         points_m = self.diffusion.denormalise(noisy_norm)
         embedded = points_m if cfg.waypoint_embed_space == "metric" else noisy_norm
-        embed = sine_embedding(embedded, cfg.waypoint_embed_dim // XY_DIMS)  # (B, K, P, E)
-        query = self.trajectory_embed(embed.reshape(batch, modes, -1))
+        embed = waypoint_embedding(embedded, cfg.waypoint_embed_dim)  # (B, K, P, E)
+        anchor_query = self.trajectory_embed(embed.reshape(batch, modes, -1))
         time_embed = self.time_mlp(timestep_embedding(timesteps, cfg.d_model))
         trajectories: List[torch.Tensor] = []
         logits: List[torch.Tensor] = []
-        for layer in self.layers:
-            query, layer_traj, layer_logits = layer(query, points_m, bev_value, agent_memory, ego_memory, time_embed)
+        query = anchor_query
+        for layer, value in zip(self.layers, values):
+            layer_query, layer_traj, layer_logits = layer(query, points_m, value, agent_memory, ego_memory, time_embed)
             trajectories.append(layer_traj)
             logits.append(layer_logits)
+            if cfg.carry_query:
+                query = layer_query
             # The next layer refines this layer's prediction; no gradient through the sampling points
             # (as DiffusionDrive), so each layer's regression is supervised on its own.
             points_m = layer_traj[..., :XY_DIMS].detach()
@@ -389,6 +536,7 @@ class TruncatedDiffusionPlanner(nn.Module):
         ego_query: torch.Tensor,
         agent_queries: torch.Tensor,
         bev_map: torch.Tensor,
+        bev_tokens: Optional[torch.Tensor] = None,
         status: Optional[torch.Tensor] = None,
         num_inference_steps: Optional[int] = None,
     ) -> Dict[str, torch.Tensor]:
@@ -397,6 +545,7 @@ class TruncatedDiffusionPlanner(nn.Module):
         :param ego_query: (B, 1, D) ego query of the perception neck.
         :param agent_queries: (B, A, D) agent queries of the perception neck.
         :param bev_map: (B, bev_channels, H, W) FPN BEV map over +-bev_range_m.
+        :param bev_tokens: (B, D, h, w) the neck's BEV tokens; required iff bev_value is "diffusiondrive".
         :param status: (B, status_dim) status vector; required iff ``status_dim > 0``.
         :param num_inference_steps: DDIM steps in eval mode (default: the config's).
         :return: dict, see the module docstring.
@@ -409,25 +558,25 @@ class TruncatedDiffusionPlanner(nn.Module):
             raise ValueError(f"agent_queries must be (B={batch}, A, {cfg.d_model}), got {tuple(agent_queries.shape)}")
         if bev_map.dim() != 4 or bev_map.shape[:2] != (batch, cfg.bev_channels):
             raise ValueError(f"bev_map must be (B={batch}, {cfg.bev_channels}, H, W), got {tuple(bev_map.shape)}")
+        if bev_tokens is not None and (bev_tokens.dim() != 4 or bev_tokens.shape[:2] != (batch, cfg.d_model)):
+            raise ValueError(f"bev_tokens must be (B={batch}, {cfg.d_model}, h, w), got {tuple(bev_tokens.shape)}")
         ego_memory = self._ego_memory(ego_query, status)
-        bev_value = self.bev_proj(bev_map)
+        values = self.layer_values(bev_map, bev_tokens)
         anchors_norm = self.diffusion.normalise(self.anchors)[None].expand(batch, -1, -1, -1)
 
         if self.training:
             noisy, timesteps = self.diffusion.add_truncated_noise(anchors_norm)
             mode_trajectories, mode_logits = self.decode(
-                self.diffusion.clip(noisy), timesteps, bev_value, agent_queries, ego_memory
+                self.diffusion.clip(noisy), timesteps, values, agent_queries, ego_memory
             )
         else:
             last: Dict[str, torch.Tensor] = {}
 
             def model_fn(sample_norm: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
-                last["traj"], last["logits"] = self.decode(sample_norm, timesteps, bev_value, agent_queries, ego_memory)
+                last["traj"], last["logits"] = self.decode(sample_norm, timesteps, values, agent_queries, ego_memory)
                 return self.diffusion.normalise(last["traj"][:, -1, ..., :XY_DIMS])
 
-            self.diffusion.denoise(
-                model_fn, anchors_norm, num_inference_steps, self.diffusion.inference_generator(ego_query.device)
-            )
+            self.diffusion.denoise(model_fn, anchors_norm, num_inference_steps)
             mode_trajectories, mode_logits = last["traj"], last["logits"]
 
         best = mode_logits[:, -1].argmax(dim=-1)

@@ -5,7 +5,15 @@ Trajectories live in a normalised space: x and y are mapped affinely to [-1, 1] 
 ``[0, truncation_timesteps)``, a small fraction of the 1000-step schedule, so the noisy input stays
 close to its anchor and the denoiser learns to refine anchors rather than to generate from pure noise.
 Inference noises the anchors at ``inference_start_timestep`` and runs a few deterministic DDIM
-(eta = 0) steps with the model predicting the clean sample.
+(eta = 0) steps with the model predicting the clean sample, on DiffusionDrive's timesteps by default
+(noise at t = 8, then passes conditioned on t = 10 and t = 0, each DDIM update stepping t -> t - 1, as
+its ``set_timesteps(1000)`` scheduler does; see :meth:`TruncatedDiffusion.inference_steps`).
+
+Random numbers (so a seeded comparison with DiffusionDrive's code is possible): training draws
+``torch.randint(0, T_trunc, (B,))`` then ``torch.randn((B, K, P, 2))`` from the global RNG; eval draws
+one ``torch.randn((B, K, P, 2))`` from the global RNG when ``inference_noise_seed < 0``, and otherwise
+one ``(1, K, P, 2)`` draw from a generator seeded afresh per call, shared by every sample, so a sample's
+plan does not depend on the batch it is in.
 
 All schedule arithmetic runs in float32 whatever the autocast dtype (square roots of cumulative
 products near 1 lose their meaning in fp16).
@@ -14,15 +22,24 @@ products near 1 lose their meaning in fp16).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, List, Optional
+from typing import Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
 from diffusers import DDIMScheduler
 
+from navsim_gmf.validation import reject_non_finite
+
 # The planner predicts the clean trajectory (diffusers' "sample"), as DiffusionDrive.
 SUPPORTED_PREDICTION_TYPES = ("sample",)
 SUPPORTED_SCHEDULES = ("linear", "scaled_linear")
+# "diffusiondrive": t_i = round(i * span / n), i = n-1 .. 0 (span 20, 2 steps: [10, 0]), each DDIM
+# update from t to t - 1. "even" (ours): n steps evenly from the start timestep down ([8, 4]), each
+# update to the next listed timestep, so every pass is conditioned on its input's noise level.
+INFERENCE_SCHEDULE_DIFFUSIONDRIVE, INFERENCE_SCHEDULE_EVEN = "diffusiondrive", "even"
+INFERENCE_SCHEDULES = (INFERENCE_SCHEDULE_DIFFUSIONDRIVE, INFERENCE_SCHEDULE_EVEN)
+# The end of the chain (abar = 1) in a (t, t_prev) pair.
+CHAIN_END = -1
 XY_DIMS = 2
 NORMALISED_SPAN = 2.0  # width of [-1, 1]
 MIN_INFERENCE_STEPS = 1
@@ -53,8 +70,13 @@ class DiffusionConfig:
     # Timestep (steps) at which anchors are noised before inference. DiffusionDrive noises at t = 8,
     # inside the training range [0, T_trunc), so the first input looks like a training input.
     inference_start_timestep: int = 8
-    # Seed of the inference noise; a negative value uses the global RNG. Seeded by default so that a
-    # PDMS evaluation is reproducible (the same token always gets the same plan).
+    # Which timesteps condition the denoising passes: one of INFERENCE_SCHEDULES.
+    inference_schedule: str = INFERENCE_SCHEDULE_DIFFUSIONDRIVE
+    # The "diffusiondrive" schedule spreads its passes over [0, span) (steps); 20 in DiffusionDrive.
+    inference_timestep_span: int = 20
+    # Seed of the inference noise; a negative value draws from the global RNG (DiffusionDrive: fresh
+    # noise on every call). Seeded by default (our choice) so that a PDMS evaluation is reproducible:
+    # the same token always gets the same plan.
     inference_noise_seed: int = 0
     # Normalisation ranges (metres) mapped to [-1, 1]: DiffusionDrive's navtrain-derived constants.
     x_min_m: float = -1.2
@@ -63,6 +85,7 @@ class DiffusionConfig:
     y_max_m: float = 26.0
 
     def __post_init__(self) -> None:
+        reject_non_finite(self)
         if self.num_train_timesteps < 1:
             raise ValueError(f"num_train_timesteps must be >= 1, got {self.num_train_timesteps}")
         if not 0.0 < self.beta_start < self.beta_end < 1.0:
@@ -87,15 +110,32 @@ class DiffusionConfig:
                 f"inference_start_timestep must be in [0, num_train_timesteps), got "
                 f"{self.inference_start_timestep}"
             )
-        if not MIN_INFERENCE_STEPS <= self.num_inference_steps <= max(self.inference_start_timestep, 1):
+        if self.inference_schedule not in INFERENCE_SCHEDULES:
             raise ValueError(
-                f"num_inference_steps must be in [1, max(inference_start_timestep, 1)], got "
-                f"{self.num_inference_steps}"
+                f"inference_schedule must be one of {INFERENCE_SCHEDULES}, got {self.inference_schedule!r}"
+            )
+        if not 1 <= self.inference_timestep_span <= self.num_train_timesteps:
+            raise ValueError(
+                f"inference_timestep_span must be in [1, num_train_timesteps], got {self.inference_timestep_span}"
+            )
+        max_steps = self.max_inference_steps
+        if not MIN_INFERENCE_STEPS <= self.num_inference_steps <= max_steps:
+            raise ValueError(
+                f"num_inference_steps must be in [1, {max_steps}] for the {self.inference_schedule!r} "
+                f"schedule, got {self.num_inference_steps}"
             )
         if self.x_max_m <= self.x_min_m:
             raise ValueError(f"x_max_m must exceed x_min_m, got {self.x_min_m}, {self.x_max_m}")
         if self.y_max_m <= self.y_min_m:
             raise ValueError(f"y_max_m must exceed y_min_m, got {self.y_min_m}, {self.y_max_m}")
+
+
+    @property
+    def max_inference_steps(self) -> int:
+        """Most passes the schedule can give distinct timesteps to."""
+        if self.inference_schedule == INFERENCE_SCHEDULE_DIFFUSIONDRIVE:
+            return self.inference_timestep_span
+        return max(self.inference_start_timestep, 1)
 
 
 def _compute_dtype(tensor: torch.Tensor) -> torch.dtype:
@@ -203,18 +243,24 @@ class TruncatedDiffusion:
         return self.add_noise(anchors_norm, noise, timesteps), timesteps
 
     # --- reverse process -------------------------------------------------------------------------
-    def inference_timesteps(self, num_steps: Optional[int] = None) -> List[int]:
-        """Strictly decreasing timesteps from ``inference_start_timestep``, evenly spaced towards 0.
+    def inference_steps(self, num_steps: Optional[int] = None) -> List[Tuple[int, int]]:
+        """The denoising passes as (t, t_prev) pairs; t_prev = -1 is the end of the chain.
 
-        2 steps from t = 8 give [8, 4]; 1 step gives [8]; 3 steps give [8, 5, 2]. Flooring keeps them
-        strictly decreasing because consecutive values differ by start / steps >= 1.
+        "diffusiondrive": 2 steps give [(10, 9), (0, -1)], 1 step [(0, -1)], 3 steps [(13, 12), (7, 6),
+        (0, -1)] (numpy's rounding of i * span / n, as DiffusionDrive computes them). "even": 2 steps
+        from t = 8 give [(8, 4), (4, -1)], 3 steps [(8, 5), (5, 2), (2, -1)].
         """
-        steps = self.config.num_inference_steps if num_steps is None else num_steps
-        start = self.config.inference_start_timestep
-        max_steps = max(start, 1)
-        if not MIN_INFERENCE_STEPS <= steps <= max_steps:
-            raise ValueError(f"num_steps must be in [1, {max_steps}], got {steps}")
-        return [(start * (steps - i)) // steps for i in range(steps)]
+        cfg = self.config
+        steps = cfg.num_inference_steps if num_steps is None else num_steps
+        if not MIN_INFERENCE_STEPS <= steps <= cfg.max_inference_steps:
+            raise ValueError(f"num_steps must be in [1, {cfg.max_inference_steps}], got {steps}")
+        if cfg.inference_schedule == INFERENCE_SCHEDULE_DIFFUSIONDRIVE:
+            ratio = cfg.inference_timestep_span / steps
+            timesteps = [int(t) for t in (np.arange(steps) * ratio).round()[::-1]]
+            return [(t, t - 1 if t > 0 else CHAIN_END) for t in timesteps]
+        start = cfg.inference_start_timestep
+        timesteps = [(start * (steps - i)) // steps for i in range(steps)]
+        return list(zip(timesteps, timesteps[1:] + [CHAIN_END]))
 
     def ddim_step(
         self, predicted_sample: torch.Tensor, timestep: int, prev_timestep: int, sample: torch.Tensor
@@ -257,44 +303,46 @@ class TruncatedDiffusion:
         out = scheduler.step(predicted_sample, timestep, sample, eta=0.0, return_dict=True)
         return out.prev_sample
 
+    def inference_noise(self, shape: Sequence[int], device: torch.device) -> torch.Tensor:
+        """The start noise (see the module docstring for the random-number contract)."""
+        seed = self.config.inference_noise_seed
+        if seed < 0:
+            return torch.randn(tuple(shape), device=device, dtype=torch.float32)
+        generator = torch.Generator(device=device)
+        generator.manual_seed(seed)
+        one = torch.randn((1, *shape[1:]), device=device, dtype=torch.float32, generator=generator)
+        return one.expand(tuple(shape))
+
     def denoise(
         self,
         model_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
         anchors_norm: torch.Tensor,
         num_steps: Optional[int] = None,
-        generator: Optional[torch.Generator] = None,
+        noise: Optional[torch.Tensor] = None,
     ) -> torch.Tensor:
-        """Inference: noise anchors at ``inference_start_timestep`` and run DDIM steps.
+        """Inference: noise anchors at ``inference_start_timestep`` and run the DDIM passes.
 
         :param model_fn: ``(x_t (B, K, P, 2) clipped normalised, t (B,) int64) -> x_0 (B, K, P, 2)``
             normalised prediction of the clean trajectories.
         :param anchors_norm: (B, K, P, 2) normalised anchors.
-        :param num_steps: denoising steps (default: the config's).
-        :param generator: RNG for the start noise.
-        :return: (B, K, P, 2) the model's clean prediction at the last step (not clipped, so a plan
+        :param num_steps: denoising passes (default: the config's).
+        :param noise: (B, K, P, 2) start noise (default: :meth:`inference_noise`).
+        :return: (B, K, P, 2) the model's clean prediction at the last pass (not clipped, so a plan
             beyond the normalisation range is not truncated).
         """
         if anchors_norm.dim() != 4 or anchors_norm.shape[-1] != XY_DIMS:
             raise ValueError(f"anchors_norm must be (B, K, P, 2), got {tuple(anchors_norm.shape)}")
-        timesteps = self.inference_timesteps(num_steps)
+        steps = self.inference_steps(num_steps)
         batch = anchors_norm.shape[0]
         device = anchors_norm.device
-        noise = torch.randn(anchors_norm.shape, device=device, dtype=torch.float32, generator=generator)
-        start = torch.full((batch,), timesteps[0], device=device, dtype=torch.long)
+        if noise is None:
+            noise = self.inference_noise(anchors_norm.shape, device)
+        start = torch.full((batch,), self.config.inference_start_timestep, device=device, dtype=torch.long)
         sample = self.add_noise(anchors_norm, noise, start)
         prediction = sample
-        for index, timestep in enumerate(timesteps):
+        for timestep, prev in steps:
             t = torch.full((batch,), timestep, device=device, dtype=torch.long)
             prediction = model_fn(self.clip(sample), t).float()
-            prev = timesteps[index + 1] if index + 1 < len(timesteps) else -1
-            if prev >= 0:
+            if prev != CHAIN_END:
                 sample = self.ddim_step(prediction, timestep, prev, sample)
         return prediction
-
-    def inference_generator(self, device: torch.device) -> Optional[torch.Generator]:
-        """A freshly seeded RNG on ``device`` per call, or None for the global RNG."""
-        if self.config.inference_noise_seed < 0:
-            return None
-        generator = torch.Generator(device=device)
-        generator.manual_seed(self.config.inference_noise_seed)
-        return generator

@@ -1,0 +1,1 @@
+"""Tools run around the agent (they import it; the agent never imports them)."""
