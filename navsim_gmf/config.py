@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, List, Mapping, Optional, Union
+from typing import Any, Dict, List, Mapping, Optional, Union
 
 from omegaconf import DictConfig, OmegaConf
 
@@ -22,19 +22,20 @@ from navsim_gmf.features.builders import FeatureConfig
 from navsim_gmf.features.targets import TargetConfig
 from navsim_gmf.losses import LossConfig
 from navsim_gmf.model.backbone import BackboneConfig
-from navsim_gmf.model.heads import AgentHeadConfig, BEVSemanticHeadConfig, PerceptionNeckConfig
+from navsim_gmf.geometry import RESNET_OUTPUT_STRIDE, BEVGeometry
+from navsim_gmf.model.heads import (
+    RESNET34_LAST_STAGE_CHANNELS,
+    AgentHeadConfig,
+    BEVSemanticHeadConfig,
+    PerceptionNeckConfig,
+)
 from navsim_gmf.model.planner.decoder import PlannerConfig
 from navsim_gmf.optim import OptimizerConfig
 from navsim_gmf.validation import reject_non_finite
 
-# Channels of the ResNet-18/34 LiDAR branch's last stage, which the perception neck tokenises
-# (unless backbone.stage_channels narrows it).
-RESNET34_LAST_STAGE_CHANNELS = 512
 # compute_trajectory's answers to an input or output it cannot plan with (GMFDriveConfig.plan_failure_policy).
 PLAN_FAILURE_FALLBACK, PLAN_FAILURE_RAISE = "fallback", "raise"
 PLAN_FAILURE_POLICIES = (PLAN_FAILURE_FALLBACK, PLAN_FAILURE_RAISE)
-# Total downsampling of a ResNet's last stage: the LiDAR grid / 32 gives the neck's BEV tokens.
-RESNET_OUTPUT_STRIDE = 32
 
 
 @dataclass
@@ -81,39 +82,84 @@ class GMFDriveConfig:
     def __post_init__(self) -> None:
         reject_non_finite(self)
         problems: List[str] = []
+        touched: Dict[int, Any] = {}
 
-        def agree(a_name: str, a: Any, b_name: str, b: Any) -> None:
-            if a != b:
-                problems.append(f"{a_name}={a} but {b_name}={b}")
+        def derive(path: str, owner: Any, name: str, value: Any, source: str) -> None:
+            """Fill an unset consumer field from its source; a set one must agree with it."""
+            current = getattr(owner, name)
+            if current is None:
+                setattr(owner, name, value)
+                touched[id(owner)] = owner
+            elif _normalised(current) != _normalised(value):
+                problems.append(f"{path}.{name}={current!r} but {source} gives {value!r}")
 
         pillars = self.features.pillars
-        if self.backbone.lidar_in_channels is None:
-            # Derived, not duplicated: the LiDAR branch reads what the pillar builder writes.
-            self.backbone.lidar_in_channels = pillars.num_channels
-        agree("backbone.lidar_in_channels", self.backbone.lidar_in_channels,
-              f"features.pillars.num_channels (kind {pillars.kind!r})", pillars.num_channels)
+        geometry = BEVGeometry.from_pillars(pillars)
+        try:
+            radius = geometry.half_extent
+        except ValueError as error:
+            raise ValueError(f"inconsistent GMFDriveConfig: {error}") from None
+        grid = "features.pillars"
+        # The LiDAR branch reads what the pillar builder writes; the neck tokenises its last stage.
+        derive("backbone", self.backbone, "lidar_in_channels", pillars.num_channels,
+               f"{grid}.num_channels (kind {pillars.kind!r})")
         stages = self.backbone.stage_channels
-        last_stage = stages[-1] if stages else RESNET34_LAST_STAGE_CHANNELS
-        agree("neck.bev_channels", self.neck.bev_channels, "the LiDAR branch's last stage width", last_stage)
-        grid_h, grid_w = pillars.grid_shape
-        agree("neck.bev_token_height", self.neck.bev_token_height,
-              f"LiDAR grid rows / {RESNET_OUTPUT_STRIDE}", grid_h // RESNET_OUTPUT_STRIDE)
-        agree("neck.bev_token_width", self.neck.bev_token_width,
-              f"LiDAR grid columns / {RESNET_OUTPUT_STRIDE}", grid_w // RESNET_OUTPUT_STRIDE)
-        agree("planner.bev_channels", self.planner.bev_channels, "backbone.bev_channels", self.backbone.bev_channels)
-        agree("bev_head.in_channels", self.bev_head.in_channels, "backbone.bev_channels", self.backbone.bev_channels)
-        agree("planner.d_model", self.planner.d_model, "neck.d_model", self.neck.d_model)
-        agree("agent_head.d_model", self.agent_head.d_model, "neck.d_model", self.neck.d_model)
-        agree("planner.num_poses", self.planner.num_poses, "targets.num_trajectory_poses", self.targets.num_trajectory_poses)
-        agree("neck.num_agents", self.neck.num_agents, "targets.max_agents", self.targets.max_agents)
-        agree("bev_head.output_height", self.bev_head.output_height, "targets.bev_height", self.targets.bev_height)
-        agree("bev_head.output_width", self.bev_head.output_width, "targets.bev_width", self.targets.bev_width)
+        derive("neck", self.neck, "bev_channels", stages[-1] if stages else RESNET34_LAST_STAGE_CHANNELS,
+               "the LiDAR branch's last stage width")
+        token_rows, token_columns = geometry.token_grid
+        derive("neck", self.neck, "bev_token_height", token_rows, f"{grid} rows / {RESNET_OUTPUT_STRIDE}")
+        derive("neck", self.neck, "bev_token_width", token_columns, f"{grid} columns / {RESNET_OUTPUT_STRIDE}")
+        derive("neck", self.neck, "num_agents", self.targets.max_agents, "targets.max_agents")
+        # Widths: every query is the neck's width; the FPN map feeds the BEV head and the planner.
+        for path, owner in (("agent_head", self.agent_head), ("planner", self.planner)):
+            derive(path, owner, "d_model", self.neck.d_model, "neck.d_model")
+        for path, owner, name in (("planner", self.planner, "bev_channels"), ("bev_head", self.bev_head, "in_channels")):
+            derive(path, owner, name, self.backbone.bev_channels, "backbone.bev_channels")
+        derive("planner", self.planner, "num_poses", self.targets.num_trajectory_poses, "targets.num_trajectory_poses")
+        # Geometry: one extent, the LiDAR grid's.
+        extent = f"{grid} extent"
+        for name, value in self.targets.geometry_fields(geometry).items():
+            derive("targets", self.targets, name, value, extent)
+        derive("agent_head", self.agent_head, "xy_range_m", radius, extent)
+        derive("planner", self.planner, "bev_range_m", radius, extent)
+        for name, source in (("output_height", "bev_height"), ("output_width", "bev_width")):
+            derive("bev_head", self.bev_head, name, getattr(self.targets, source), f"targets.{source}")
+        derive("bev_head", self.bev_head, "map_range_m", radius, extent)
+        derive("bev_head", self.bev_head, "target_pixel_size_m", self.targets.bev_pixel_size, "targets.bev_pixel_size")
+        fusion = self.backbone.fusion
+        derive("backbone.fusion.hca", fusion.hca, "bev_x_range_m", geometry.x_range, extent)
+        derive("backbone.fusion.hca", fusion.hca, "bev_y_range_m", geometry.y_range, extent)
+        derive("backbone.fusion.bev_ssm.pe", fusion.bev_ssm.pe, "x_range", geometry.x_range, extent)
+        derive("backbone.fusion.bev_ssm.pe", fusion.bev_ssm.pe, "y_range", geometry.y_range, extent)
+        # TransFuser's GPT pools each input to its stride-32 grid.
+        camera_rows, camera_columns = self.features.camera.output_shape[1:]
+        tokens = "backbone.fusion.self_attention"
+        derive(tokens, fusion.self_attention, "image_token_height", camera_rows // RESNET_OUTPUT_STRIDE,
+               f"features.camera.output_height / {RESNET_OUTPUT_STRIDE}")
+        derive(tokens, fusion.self_attention, "image_token_width", camera_columns // RESNET_OUTPUT_STRIDE,
+               f"features.camera.output_width / {RESNET_OUTPUT_STRIDE}")
+        derive(tokens, fusion.self_attention, "lidar_token_height", token_rows, f"{grid} rows / {RESNET_OUTPUT_STRIDE}")
+        derive(tokens, fusion.self_attention, "lidar_token_width", token_columns, f"{grid} columns / {RESNET_OUTPUT_STRIDE}")
         if self.plan_failure_policy not in PLAN_FAILURE_POLICIES:
             problems.append(f"plan_failure_policy must be one of {PLAN_FAILURE_POLICIES}, got {self.plan_failure_policy!r}")
         if self.anchors_path is not None and self.use_builtin_anchors:
             problems.append("set either anchors_path or use_builtin_anchors, not both")
         if problems:
             raise ValueError("inconsistent GMFDriveConfig: " + "; ".join(problems))
+        for owner in touched.values():  # the filled-in values pass each component's own checks
+            owner.__post_init__()
+
+    @property
+    def geometry(self) -> BEVGeometry:
+        """The BEV geometry every consumer derives from (the LiDAR grid)."""
+        return BEVGeometry.from_pillars(self.features.pillars)
+
+
+def _normalised(value: Any) -> Any:
+    # OmegaConf hands tuples back as lists and ints where floats are declared.
+    if isinstance(value, (list, tuple)):
+        return tuple(float(v) for v in value)
+    return float(value) if isinstance(value, int) and not isinstance(value, bool) else value
 
 
 def resolve_config(config: Union[None, GMFDriveConfig, Mapping[str, Any], DictConfig] = None) -> GMFDriveConfig:

@@ -91,6 +91,11 @@ class DemoConfig:
     # agent's cosine schedule runs over the step budget (its "epochs" are steps here): linear warm-up,
     # then decay to lr * min_lr_fraction, so the last weights are not a snapshot of a noisy walk.
     lr: float = 3e-3
+    # Focal-loss reduction of the demo's training (LossConfig.trajectory_cls_reduction): "sum_modes"
+    # normalises by the positives (RetinaNet's), 20x DiffusionDrive's mean over the modes, because with
+    # the mean DiffusionDrive's own code does not learn to choose a mode in a CPU demo's 1000 steps
+    # (docs/demo.md). The network is the default one either way.
+    cls_reduction: str = "sum_modes"
     warmup_steps: int = 50
     min_lr_fraction: float = 0.02
     num_modes: int = 20
@@ -137,10 +142,11 @@ def agent_overrides(config: DemoConfig, variant: str, anchors_path: Optional[str
 
     overrides = preset("small_cpu")
     overrides["backbone"].setdefault("fusion", {})["variant"] = variant
-    # Narrow stages (last one included): 2x faster steps than (16, 32, 64, 512) (docs/demo.md).
+    # Narrow stages (last one included, which the neck follows): 2x faster steps than
+    # (16, 32, 64, 512) (docs/demo.md).
     overrides["backbone"]["stage_channels"] = list(config.stage_channels)
-    overrides["neck"]["bev_channels"] = int(config.stage_channels[-1])
     overrides["planner"]["num_modes"] = int(config.num_modes)
+    overrides["loss"] = {"trajectory_cls_reduction": config.cls_reduction}
     # The cosine schedule is stepped once per optimiser step by the demo's loop: "epochs" are steps.
     overrides["optimizer"] = {"lr": float(config.lr), "schedule": "cosine", "max_epochs": int(config.steps),
                               "warmup_epochs": int(config.warmup_steps),

@@ -116,3 +116,8 @@ def optional_positive(config: Any, name: str) -> Optional[float]:
     if value is not None and not value > 0:
         raise config_error(config, name, "> 0 or None")
     return value
+
+
+def set_fields(config: Any, *names: str) -> tuple:
+    """The names among ``names`` whose field is set (not None): derived fields are checked once set."""
+    return tuple(name for name in names if getattr(config, name) is not None)

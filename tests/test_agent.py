@@ -181,12 +181,13 @@ def test_bad_features_and_config_errors_name_the_problem(agent):
         resolve_config(tiny_config(**{"features.pillars.kind": "8d", "backbone.lidar_in_channels": 14}))
 
 
-def test_narrow_last_stage_needs_a_matching_neck():
+def test_narrow_last_stage_is_followed_by_the_neck():
     narrow = {"backbone.stage_channels": [16, 32, 64, 128]}
-    with pytest.raises(ValueError, match="neck.bev_channels=512 but the LiDAR branch's last stage width=128"):
-        resolve_config(tiny_config(**narrow))
+    assert resolve_config(tiny_config(**narrow)).neck.bev_channels == 128  # derived
+    with pytest.raises(ValueError, match="neck.bev_channels=512 but the LiDAR branch's last stage width gives 128"):
+        resolve_config(tiny_config(**narrow, **{"neck.bev_channels": 512}))
     torch.manual_seed(0)
-    agent = GMFDriveAgent(tiny_config(**narrow, **{"neck.bev_channels": 128}))
+    agent = GMFDriveAgent(tiny_config(**narrow))
     features, targets = fake_batch(agent)
     agent.train()
     assert torch.isfinite(agent.compute_loss(features, targets, agent(features)))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+import torch
 from hydra import compose, initialize_config_dir, initialize_config_module
 from hydra.core.global_hydra import GlobalHydra
 from hydra.core.plugins import Plugins
@@ -107,3 +108,59 @@ def test_search_path_plugin_makes_agent_group_resolvable(tmp_path):
         GlobalHydra.instance().clear()
     assert cfg.agent.config.backbone.fusion.variant == "sa"
     assert cfg.agent._target_ == "navsim_gmf.agent.GMFDriveAgent"
+
+
+def test_every_bev_consumer_follows_the_lidar_range():
+    """One geometry: set the LiDAR grid to +-40 m and every consumer derives it."""
+    config = resolve_config({"features": {"pillars": {"x_min": -40.0, "x_max": 40.0, "y_min": -40.0, "y_max": 40.0}}})
+    assert (config.targets.agent_x_min, config.targets.agent_x_max) == (-40.0, 40.0)
+    assert (config.targets.agent_y_min, config.targets.agent_y_max) == (-40.0, 40.0)
+    assert (config.targets.bev_height, config.targets.bev_width, config.targets.bev_radius) == (160, 320, 40.0)
+    assert config.agent_head.xy_range_m == 40.0 and config.planner.bev_range_m == 40.0
+    assert (config.bev_head.output_height, config.bev_head.output_width, config.bev_head.map_range_m) == (160, 320, 40.0)
+    fusion = config.backbone.fusion
+    assert fusion.hca.bev_x_range_m == fusion.hca.bev_y_range_m == (-40.0, 40.0)
+    assert fusion.bev_ssm.pe.x_range == fusion.bev_ssm.pe.y_range == (-40.0, 40.0)
+    assert (config.neck.bev_token_height, config.neck.bev_token_width) == (10, 10)  # 320 cells / 32
+    assert (fusion.self_attention.lidar_token_height, fusion.self_attention.image_token_width) == (10, 32)
+
+
+def test_widths_are_set_once():
+    config = resolve_config({"neck": {"d_model": 128, "num_heads": 4}, "backbone": {"bev_channels": 32},
+                             "targets": {"num_trajectory_poses": 6, "max_agents": 12}})
+    assert config.planner.d_model == config.agent_head.d_model == 128
+    assert config.planner.bev_channels == config.bev_head.in_channels == 32
+    assert config.planner.num_poses == 6 and config.neck.num_agents == 12
+
+
+@pytest.mark.parametrize("override,names", [
+    ({"planner": {"bev_range_m": 32.0}}, ["planner.bev_range_m=32.0", "features.pillars extent gives 40.0"]),
+    ({"planner": {"d_model": 128}}, ["planner.d_model=128", "neck.d_model gives 256"]),
+    ({"backbone": {"fusion": {"hca": {"bev_x_range_m": [-32.0, 32.0]}}}}, ["backbone.fusion.hca.bev_x_range_m"]),
+])
+def test_a_consumer_that_disagrees_is_an_error_naming_both(override, names):
+    pillars = {"features": {"pillars": {"x_min": -40.0, "x_max": 40.0, "y_min": -40.0, "y_max": 40.0}}}
+    with pytest.raises(ValueError) as error:
+        resolve_config({**pillars, **override})
+    for name in names:
+        assert name in str(error.value)
+
+
+def test_an_asymmetric_grid_is_refused_by_name():
+    with pytest.raises(ValueError, match=r"centred square LiDAR grid .* x \(0.0, 64.0\)"):
+        resolve_config({"features": {"pillars": {"x_min": 0.0, "x_max": 64.0}}})
+
+
+def test_a_40_m_agent_plans(tmp_path):
+    from navsim_gmf.agent import GMFDriveAgent
+    from navsim_gmf.presets import preset
+
+    overrides = preset("small_cpu")
+    overrides["features"]["pillars"].update(x_min=-40.0, x_max=40.0, y_min=-40.0, y_max=40.0, resolution=1.25)
+    agent = GMFDriveAgent(dict(overrides, use_builtin_anchors=True)).eval()
+    grid = agent.config.features.pillars.grid_shape
+    features = {"camera_feature": torch.rand(1, 3, 64, 256), "lidar_feature": torch.rand(1, 14, *grid),
+                "status_feature": torch.rand(1, 8)}
+    with torch.no_grad():
+        out = agent(features)
+    assert out["bev_semantic_map"].shape[-2:] == (160, 320) and torch.isfinite(out["trajectory"]).all()

@@ -66,7 +66,7 @@ def test_output_shapes_train_and_eval():
 
 
 def test_defaults_are_diffusiondrives_and_our_additions_are_off():
-    config = PlannerConfig()
+    config = PlannerConfig().resolved()
     assert (config.d_model, config.num_heads, config.d_ffn, config.num_layers, config.num_modes) == (256, 8, 1024, 2, 20)
     assert (config.dropout, config.attention_dropout, config.cls_prior_prob) == (0.1, 0.0, 0.01)
     assert (config.sampling_heads, config.sampling_points, config.learn_offsets, config.status_dim) == (1, 1, False, 0)

@@ -166,7 +166,8 @@ def test_bev_head_transfuser_mode_is_misaligned():
 def test_bev_head_errors():
     assert BEVSemanticHeadConfig().mode == "transfuser"  # TransFuser's / DiffusionDrive's head by default
     with pytest.raises(ValueError, match="front_crop"):
-        BEVSemanticHeadConfig(output_height=256, mode="front_crop")
+        BEVSemanticHeadConfig(output_height=256, output_width=256, map_range_m=32.0, target_pixel_size_m=0.25,
+                              mode="front_crop")
     BEVSemanticHeadConfig(output_height=256, mode="transfuser")  # the original accepts any size
     with pytest.raises(ValueError, match="mode"):
         BEVSemanticHeadConfig(mode="centre")

@@ -293,7 +293,7 @@ def test_bev_target_from_reader_map_marks_road_under_ego(split, frames):
     current = scene.frames[3]
     semantic = targets.bev_semantic_target(scene.map_api, current.ego_status.ego_pose, current.annotations.boxes,
                                            current.annotations.names)
-    config = targets.TargetConfig()
+    config = targets.TargetConfig().resolved()
     row0, col0 = 2, config.bev_width // 2  # just ahead of the rear axle: the ego's own lane
     assert semantic[row0, col0] in (1, 3)  # road or centre line, never background
     assert (semantic == 2).any()  # sidewalks along the road within 32 m

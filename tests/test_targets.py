@@ -278,7 +278,7 @@ def test_box_corners_order_and_rotation():
     [
         ({"max_agents": 0}, "max_agents"),
         ({"bev_pixel_size": 0.0}, "bev_pixel_size"),
-        ({"agent_x_max": -40.0}, "agent_x_max"),
+        ({"agent_x_min": -30.0, "agent_x_max": -40.0}, "agent_x_max"),
         ({"road_layers": ("LANES",)}, "road_layers"),
         ({"vehicle_names": "vehicle"}, "vehicle_names"),
     ],

@@ -216,7 +216,7 @@ class GMFTargetBuilder(AbstractTargetBuilder):
 
     def __init__(self, config: Optional[TargetConfig] = None) -> None:
         super().__init__()
-        self._config = config or TargetConfig()
+        self._config = (config or TargetConfig()).resolved()
 
     @property
     def config(self) -> TargetConfig:

@@ -35,7 +35,8 @@ import numpy as np
 from shapely import affinity
 
 from navsim_gmf.navsim_api import SemanticMapLayer, make_point
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.geometry import NAVSIM_GEOMETRY, NAVSIM_RESOLUTION_M, BEVGeometry, fill_unset
+from navsim_gmf.validation import reject_non_finite, require_at_least, require_less, require_positive
 
 # Box layout of NAVSIM Annotations.boxes (BoundingBoxIndex): x, y, z, length, width, height, heading.
 BOX_SIZE = 7
@@ -43,6 +44,8 @@ BOX_X, BOX_Y, BOX_Z, BOX_LENGTH, BOX_WIDTH, BOX_HEIGHT, BOX_HEADING = range(BOX_
 # Agent target layout (TransFuser BoundingBox2DIndex): x, y, heading, length, width.
 AGENT_STATE_COLUMNS = (BOX_X, BOX_Y, BOX_HEADING, BOX_LENGTH, BOX_WIDTH)
 AGENT_STATE_SIZE = len(AGENT_STATE_COLUMNS)
+# A BEV pixel size must divide the LiDAR extent into whole pixels, up to float rounding.
+PIXEL_TOLERANCE = 1e-6
 
 logger = logging.getLogger(__name__)
 
@@ -84,27 +87,33 @@ NUM_BEV_CLASSES = len(BEV_CLASS_NAMES)
 
 @dataclass
 class TargetConfig:
-    """Targets of the perception heads and the planner (defaults = NAVSIM v1.1 TransFuser)."""
+    """Targets of the perception heads and the planner (defaults = NAVSIM v1.1 TransFuser).
+
+    The geometry fields (``agent_*``, ``bev_height``, ``bev_width``, ``bev_radius``) are derived by
+    ``GMFDriveConfig`` from the LiDAR grid (navsim_gmf.geometry); left unset (None) in a config
+    built on its own, they take NAVSIM's +-32 m grid (:meth:`resolved`).
+    """
 
     # Future poses in the trajectory target: 8 = 4 s at NAVSIM's 0.5 s (TransFuser's sampling).
     num_trajectory_poses: int = 8
     # Agent slots (TransFuser num_bounding_boxes = 30); fewer agents are zero-padded, label False.
     max_agents: int = 30
     # Square in which an agent's centre must lie (m, ego frame, bounds inclusive): TransFuser uses
-    # its LiDAR range, +-32 m.
-    agent_x_min: float = -32.0
-    agent_x_max: float = 32.0
-    agent_y_min: float = -32.0
-    agent_y_max: float = 32.0
+    # its LiDAR range. Derived from the LiDAR grid.
+    agent_x_min: Optional[float] = None
+    agent_x_max: Optional[float] = None
+    agent_y_min: Optional[float] = None
+    agent_y_max: Optional[float] = None
     # Annotation names detected by the agent head: TransFuser keeps vehicles only.
     agent_names: Tuple[str, ...] = ("vehicle",)
-    # BEV semantic grid: rows along x from the ego forward, columns along y centred on the ego.
-    # 128 x 256 at 0.25 m = TransFuser's front half of its 64 m LiDAR square.
-    bev_height: int = 128
-    bev_width: int = 256
-    bev_pixel_size: float = 0.25
-    # Map query radius (m) around the ego: TransFuser's bev_radius, the largest LiDAR bound.
-    bev_radius: float = 32.0
+    # BEV semantic grid: rows along x from the ego forward, columns along y centred on the ego, at
+    # bev_pixel_size: the front half of the LiDAR square (derived: R / pixel rows, 2R / pixel columns;
+    # 128 x 256 at 0.25 m for TransFuser's +-32 m).
+    bev_height: Optional[int] = None
+    bev_width: Optional[int] = None
+    bev_pixel_size: float = NAVSIM_RESOLUTION_M
+    # Map query radius (m) around the ego: TransFuser's bev_radius, the LiDAR half extent (derived).
+    bev_radius: Optional[float] = None
     # Centerline width (pixels) in cv2.polylines (TransFuser: 2).
     centerline_thickness: int = 2
     # Map layers (SemanticMapLayer member names) and annotation names of each class.
@@ -117,19 +126,12 @@ class TargetConfig:
 
     def __post_init__(self) -> None:
         reject_non_finite(self)
-        for name in ("num_trajectory_poses", "max_agents", "bev_height", "bev_width", "centerline_thickness"):
-            value = getattr(self, name)
-            if int(value) != value or value < 1:
-                raise ValueError(f"TargetConfig.{name} must be an int >= 1, got {value}")
+        require_at_least(self, 1, "num_trajectory_poses", "max_agents", "centerline_thickness")
+        require_at_least(self, 1, *(name for name in ("bev_height", "bev_width") if getattr(self, name) is not None))
         for lo_name, hi_name in (("agent_x_min", "agent_x_max"), ("agent_y_min", "agent_y_max")):
-            if not getattr(self, hi_name) > getattr(self, lo_name):
-                raise ValueError(
-                    f"TargetConfig.{hi_name} ({getattr(self, hi_name)}) must be > {lo_name} "
-                    f"({getattr(self, lo_name)})"
-                )
-        for name in ("bev_pixel_size", "bev_radius"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"TargetConfig.{name} must be > 0, got {getattr(self, name)}")
+            if getattr(self, lo_name) is not None and getattr(self, hi_name) is not None:
+                require_less(self, lo_name, hi_name)
+        require_positive(self, "bev_pixel_size", *(["bev_radius"] if self.bev_radius is not None else []))
         known_layers = set(SemanticMapLayer.__members__)
         for name in ("road_layers", "walkway_layers", "centerline_layers"):
             unknown = [layer for layer in getattr(self, name) if layer not in known_layers]
@@ -140,14 +142,26 @@ class TargetConfig:
             if isinstance(value, str) or not all(isinstance(item, str) for item in value):
                 raise ValueError(f"TargetConfig.{name} must be a tuple of str, got {value!r}")
 
+    def geometry_fields(self, geometry: BEVGeometry) -> dict:
+        """The geometry fields as ``geometry`` implies them (GMFDriveConfig derives them from it)."""
+        radius = geometry.half_extent
+        rows, columns = radius / self.bev_pixel_size, 2 * radius / self.bev_pixel_size
+        if abs(rows - round(rows)) > PIXEL_TOLERANCE or abs(columns - round(columns)) > PIXEL_TOLERANCE:
+            raise ValueError(f"TargetConfig.bev_pixel_size ({self.bev_pixel_size} m) must divide the LiDAR half "
+                             f"extent ({radius} m) into whole pixels")
+        return {"agent_x_min": geometry.x_min, "agent_x_max": geometry.x_max, "agent_y_min": geometry.y_min,
+                "agent_y_max": geometry.y_max, "bev_height": int(round(rows)), "bev_width": int(round(columns)),
+                "bev_radius": radius}
+
+    def resolved(self) -> "TargetConfig":
+        """This config with every unset geometry field at NAVSIM's grid."""
+        return fill_unset(self, self.geometry_fields(NAVSIM_GEOMETRY))
+
     @property
     def bev_shape(self) -> Tuple[int, int]:
         """(H, W) of the BEV semantic target."""
-        return (int(self.bev_height), int(self.bev_width))
-
-    @property
-    def num_bev_classes(self) -> int:
-        return NUM_BEV_CLASSES
+        resolved = self.resolved()
+        return (int(resolved.bev_height), int(resolved.bev_width))
 
 
 def _boxes_array(boxes: Any, names: Sequence[str]) -> np.ndarray:
@@ -186,7 +200,7 @@ def trajectory_target(future_poses: Any, config: Optional[TargetConfig] = None) 
 
     :raises ValueError: for a wrong shape or non-finite poses.
     """
-    config = config or TargetConfig()
+    config = (config or TargetConfig()).resolved()
     poses = np.asarray(future_poses, dtype=np.float64)
     expected = (int(config.num_trajectory_poses), POSE_SIZE)
     if poses.shape != expected:
@@ -207,7 +221,7 @@ def agent_targets(
         by centre distance to the ego (ties keep annotation order), rows past the last agent 0;
         agent_labels (max_agents,) bool.
     """
-    config = config or TargetConfig()
+    config = (config or TargetConfig()).resolved()
     boxes = _boxes_array(boxes, names)
     states = np.zeros((int(config.max_agents), AGENT_STATE_SIZE), dtype=np.float32)
     labels = np.zeros(int(config.max_agents), dtype=bool)
@@ -366,7 +380,7 @@ def bev_semantic_target(
     :param names: N annotation names.
     :raises ValueError: for a missing map API, a bad pose or boxes, or a layer missing from a query.
     """
-    config = config or TargetConfig()
+    config = (config or TargetConfig()).resolved()
     if map_api is None:
         raise ValueError("bev_semantic_target: map_api is None (the scene has no map)")
     ego_pose = np.asarray(ego_pose_global, dtype=np.float64)
@@ -391,7 +405,7 @@ def bev_semantic_target(
 
 def bev_pixel_to_ego(row: float, column: float, config: Optional[TargetConfig] = None) -> Tuple[float, float]:
     """Ego-frame (x, y) in metres of the lower corner of BEV target cell (row, column)."""
-    config = config or TargetConfig()
+    config = (config or TargetConfig()).resolved()
     return (
         float(row) * config.bev_pixel_size,
         (float(column) - config.bev_width * HALF) * config.bev_pixel_size,

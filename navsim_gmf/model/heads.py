@@ -22,7 +22,16 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.geometry import NAVSIM_GEOMETRY, fill_unset
+from navsim_gmf.validation import (
+    reject_non_finite,
+    require_at_least,
+    require_divisible,
+    require_fraction,
+    require_one_of,
+    require_positive,
+    set_fields,
+)
 
 # Agent state layout, as NAVSIM's BoundingBox2DIndex: x, y, heading, length, width.
 AGENT_STATE_DIM = 5
@@ -30,6 +39,12 @@ AGENT_XY = slice(0, 2)
 AGENT_HEADING = 2
 AGENT_SIZE = slice(3, 5)
 BEV_HEAD_MODES = ("front_crop", "transfuser")
+# TransFuser's / DiffusionDrive's query width (tf_d_model), its agent slots and its FPN BEV width.
+TRANSFUSER_D_MODEL = 256
+NAVSIM_NUM_AGENTS = 30
+FPN_BEV_CHANNELS = 64
+# Channels of a ResNet-18/34's last stage, which the perception neck tokenises.
+RESNET34_LAST_STAGE_CHANNELS = 512
 # nn.MultiheadAttention stacks the q, k and v input projections into one (3D, D) matrix.
 MHA_STACKED_PROJECTIONS = 3
 CONV3_PADDING = 1
@@ -138,34 +153,41 @@ class TransformerDecoderLayer(nn.Module):
 
 @dataclass
 class PerceptionNeckConfig:
-    """TransFuser's query decoder over the fused 8x8 BEV tokens and the status token."""
+    """TransFuser's query decoder over the fused 8x8 BEV tokens and the status token.
 
-    # Channels of the backbone's fused LiDAR-branch map (ResNet-34 stage 4).
-    bev_channels: int = 512
-    # Spatial size of that map (tokens): 8x8 for a 256x256 LiDAR grid at stride 32.
-    bev_token_height: int = 8
-    bev_token_width: int = 8
+    ``bev_channels``, ``bev_token_height`` / ``bev_token_width`` and ``num_agents`` are derived by
+    ``GMFDriveConfig`` (the LiDAR branch's last stage, the LiDAR grid / 32, the agent targets); unset
+    in a config built on its own, they take NAVSIM's values (:meth:`resolved`).
+    """
+
+    # Channels of the backbone's fused LiDAR-branch map (ResNet-34 stage 4: 512). Derived.
+    bev_channels: Optional[int] = None
+    # Spatial size of that map (tokens): 8x8 for a 256x256 LiDAR grid at stride 32. Derived.
+    bev_token_height: Optional[int] = None
+    bev_token_width: Optional[int] = None
     # Status vector: driving command (4) + velocity (2) + acceleration (2).
     status_dim: int = 8
     # Transformer width, heads, FFN width, depth and dropout: TransFuser's values (tf_dropout = 0).
-    d_model: int = 256
+    # d_model is the width of every query: the agent head and the planner take it from here.
+    d_model: int = TRANSFUSER_D_MODEL
     num_heads: int = 8
     d_ffn: int = 1024
     num_layers: int = 3
     dropout: float = 0.0
-    # Agent queries (NAVSIM's 30 bounding-box targets); one ego query is added.
-    num_agents: int = 30
+    # Agent queries (NAVSIM's 30 bounding-box targets); one ego query is added. Derived.
+    num_agents: Optional[int] = None
 
     def __post_init__(self) -> None:
         reject_non_finite(self)
-        for name in ("bev_channels", "bev_token_height", "bev_token_width", "status_dim", "d_model",
-                     "num_heads", "d_ffn", "num_layers", "num_agents"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.d_model % self.num_heads != 0:
-            raise ValueError(f"d_model ({self.d_model}) must be divisible by num_heads ({self.num_heads})")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+        require_at_least(self, 1, "status_dim", "d_model", "num_heads", "d_ffn", "num_layers",
+                         *set_fields(self, "bev_channels", "bev_token_height", "bev_token_width", "num_agents"))
+        require_divisible(self, "d_model", "num_heads")
+        require_fraction(self, "dropout")
+
+    def resolved(self) -> "PerceptionNeckConfig":  # noqa: D102
+        token_rows, token_columns = NAVSIM_GEOMETRY.token_grid
+        return fill_unset(self, {"bev_channels": RESNET34_LAST_STAGE_CHANNELS, "bev_token_height": token_rows,
+                                 "bev_token_width": token_columns, "num_agents": NAVSIM_NUM_AGENTS})
 
 
 class NeckOutput(NamedTuple):
@@ -189,6 +211,7 @@ class PerceptionNeck(nn.Module):
 
     def __init__(self, config: PerceptionNeckConfig) -> None:
         super().__init__()
+        config = config.resolved()
         self.config = config
         num_tokens = config.bev_token_height * config.bev_token_width + 1
         self.bev_downscale = nn.Conv2d(config.bev_channels, config.d_model, kernel_size=1)
@@ -219,20 +242,22 @@ class PerceptionNeck(nn.Module):
 
 @dataclass
 class AgentHeadConfig:
-    """TransFuser's per-query box regression and existence logit."""
+    """TransFuser's per-query box regression and existence logit (``d_model`` and ``xy_range_m``
+    derived by ``GMFDriveConfig`` from the neck and the LiDAR grid; NAVSIM's when unset)."""
 
-    d_model: int = 256
+    d_model: Optional[int] = None
     # Hidden width of the state MLP.
     d_ffn: int = 1024
-    # Agent centres are squashed to +-this many metres (the agent target's range).
-    xy_range_m: float = 32.0
+    # Agent centres are squashed to +-this many metres: the LiDAR half extent (the agent targets').
+    xy_range_m: Optional[float] = None
 
     def __post_init__(self) -> None:
         reject_non_finite(self)
-        if self.d_model < 1 or self.d_ffn < 1:
-            raise ValueError(f"d_model and d_ffn must be >= 1, got {self.d_model}, {self.d_ffn}")
-        if self.xy_range_m <= 0:
-            raise ValueError(f"xy_range_m must be > 0, got {self.xy_range_m}")
+        require_at_least(self, 1, "d_ffn", *set_fields(self, "d_model"))
+        require_positive(self, *set_fields(self, "xy_range_m"))
+
+    def resolved(self) -> "AgentHeadConfig":  # noqa: D102
+        return fill_unset(self, {"d_model": TRANSFUSER_D_MODEL, "xy_range_m": NAVSIM_GEOMETRY.half_extent})
 
 
 class AgentHead(nn.Module):
@@ -240,6 +265,7 @@ class AgentHead(nn.Module):
 
     def __init__(self, config: AgentHeadConfig) -> None:
         super().__init__()
+        config = config.resolved()
         self.config = config
         self.mlp_states = nn.Sequential(
             nn.Linear(config.d_model, config.d_ffn), nn.ReLU(), nn.Linear(config.d_ffn, AGENT_STATE_DIM)
@@ -257,19 +283,24 @@ class AgentHead(nn.Module):
 
 @dataclass
 class BEVSemanticHeadConfig:
-    """BEV semantic segmentation head on the FPN BEV map."""
+    """BEV semantic segmentation head on the FPN BEV map.
 
-    # Channels of the FPN BEV map.
-    in_channels: int = 64
+    ``in_channels`` (the FPN width), the output grid and the metric extent are derived by
+    ``GMFDriveConfig`` from the backbone, the targets and the LiDAR grid; NAVSIM's when unset.
+    """
+
+    # Channels of the FPN BEV map. Derived.
+    in_channels: Optional[int] = None
     # NAVSIM/TransFuser's 7 classes (background, road, walkway, centerline, static, vehicle, pedestrian).
     num_classes: int = 7
-    # Target grid (pixels): 128 rows (x from 0 to 32 m) x 256 columns (y from -32 to 32 m).
-    output_height: int = 128
-    output_width: int = 256
+    # Target grid (pixels): 128 rows (x from 0 to 32 m) x 256 columns (y from -32 to 32 m). Derived.
+    output_height: Optional[int] = None
+    output_width: Optional[int] = None
     # Metric extent: the map covers x, y in [-map_range_m, map_range_m]; a target pixel is
     # target_pixel_size_m wide with row 0 at x = 0 (front half only) and column 0 at y = -map_range_m.
-    map_range_m: float = 32.0
-    target_pixel_size_m: float = 0.25
+    # Derived.
+    map_range_m: Optional[float] = None
+    target_pixel_size_m: Optional[float] = None
     # "transfuser" (TransFuser's and DiffusionDrive's): upsample the full +-32 m map onto the
     # front-half target, a spatial mismatch the original has. "front_crop" (ours, an ablation): crop
     # the map's front half (x >= 0) before upsampling, so each target pixel sees the map cell at
@@ -278,14 +309,11 @@ class BEVSemanticHeadConfig:
 
     def __post_init__(self) -> None:
         reject_non_finite(self)
-        for name in ("in_channels", "num_classes", "output_height", "output_width"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.mode not in BEV_HEAD_MODES:
-            raise ValueError(f"mode must be one of {BEV_HEAD_MODES}, got {self.mode!r}")
-        if self.map_range_m <= 0 or self.target_pixel_size_m <= 0:
-            raise ValueError("map_range_m and target_pixel_size_m must be > 0")
-        if self.mode == "front_crop":
+        require_at_least(self, 1, "num_classes", *set_fields(self, "in_channels", "output_height", "output_width"))
+        require_one_of(self, "mode", BEV_HEAD_MODES)
+        require_positive(self, *set_fields(self, "map_range_m", "target_pixel_size_m"))
+        if self.mode == "front_crop" and None not in (self.output_height, self.output_width, self.map_range_m,
+                                                     self.target_pixel_size_m):
             height_m = self.output_height * self.target_pixel_size_m
             width_m = self.output_width * self.target_pixel_size_m
             if not math.isclose(height_m, self.map_range_m) or not math.isclose(width_m, 2 * self.map_range_m):
@@ -295,12 +323,19 @@ class BEVSemanticHeadConfig:
                     f"and output_width*target_pixel_size_m={width_m} m must equal 2*map_range_m"
                 )
 
+    def resolved(self) -> "BEVSemanticHeadConfig":  # noqa: D102
+        radius, pixel = NAVSIM_GEOMETRY.half_extent, NAVSIM_GEOMETRY.resolution
+        return fill_unset(self, {"in_channels": FPN_BEV_CHANNELS, "output_height": int(round(radius / pixel)),
+                                 "output_width": int(round(2 * radius / pixel)), "map_range_m": radius,
+                                 "target_pixel_size_m": pixel})
+
 
 class BEVSemanticHead(nn.Module):
     """bev_feature_upscale (B, C, H, W) -> {"bev_semantic_map": (B, num_classes, out_h, out_w)} logits."""
 
     def __init__(self, config: BEVSemanticHeadConfig) -> None:
         super().__init__()
+        config = config.resolved()
         self.config = config
         self.conv = nn.Conv2d(config.in_channels, config.in_channels, kernel_size=3, padding=CONV3_PADDING)
         self.classifier = nn.Conv2d(config.in_channels, config.num_classes, kernel_size=1)

@@ -34,7 +34,6 @@ from navsim_gmf.features.builders import (
     STATUS_FEATURE_KEY,
     TRAJECTORY_KEY,
 )
-from navsim_gmf.config import RESNET_OUTPUT_STRIDE
 from navsim_gmf.features.status import DRIVING_COMMAND_SIZE
 from navsim_gmf.tools.threads import set_threads
 
@@ -60,12 +59,11 @@ LR_SCHEDULES = ("constant", "cosine")
 DEFAULT_EVAL_SEEDS = tuple(range(10))
 # The CI-sized setting on top of the small_cpu preset: narrow ResNet-18 stages (the demo's), a
 # 32 x 128 camera (1 x 4 tokens at stride 32), 2 m LiDAR cells (32 x 32 inputs, 1 x 1 BEV tokens, an
-# 8 x 8 FPN map) and a 32 x 64 BEV target at 1 m. A step then takes ~0.13 s (DiffusionDrive's
+# 8 x 8 FPN map) and a 32 x 64 BEV target at 1 m (the grids follow from these sizes). A step then takes ~0.13 s (DiffusionDrive's
 # network) and ~0.33 s (GMF-Drive) on one core, against ~2 s at small_cpu's own sizes.
 CI_STAGE_CHANNELS = (16, 32, 64, 128)
 CI_CAMERA_SIZE = (32, 128)
 CI_LIDAR_RESOLUTION_M = 2.0
-CI_TOKEN_GRID = 1
 CI_BEV_TARGET = (32, 64)
 CI_BEV_PIXEL_M = 1.0
 CI_NUM_SAMPLES = 4
@@ -179,17 +177,11 @@ def ci_overrides(reference: str) -> Dict[str, Any]:
 
     if reference not in CI_REFERENCES:
         raise KeyError(f"unknown reference {reference!r}; known: {sorted(CI_REFERENCES)}")
-    stride = RESNET_OUTPUT_STRIDE
     sizes = {
         "features": {"camera": {"output_height": CI_CAMERA_SIZE[0], "output_width": CI_CAMERA_SIZE[1]},
                      "pillars": {"resolution": CI_LIDAR_RESOLUTION_M}},
-        "backbone": {"stage_channels": list(CI_STAGE_CHANNELS), "fusion": {"self_attention": {
-            "image_token_height": CI_CAMERA_SIZE[0] // stride, "image_token_width": CI_CAMERA_SIZE[1] // stride,
-            "lidar_token_height": CI_TOKEN_GRID, "lidar_token_width": CI_TOKEN_GRID}}},
-        "neck": {"bev_channels": CI_STAGE_CHANNELS[-1], "bev_token_height": CI_TOKEN_GRID, "bev_token_width": CI_TOKEN_GRID},
-        "targets": {"bev_height": CI_BEV_TARGET[0], "bev_width": CI_BEV_TARGET[1], "bev_pixel_size": CI_BEV_PIXEL_M},
-        "bev_head": {"output_height": CI_BEV_TARGET[0], "output_width": CI_BEV_TARGET[1],
-                     "target_pixel_size_m": CI_BEV_PIXEL_M},
+        "backbone": {"stage_channels": list(CI_STAGE_CHANNELS)},
+        "targets": {"bev_pixel_size": CI_BEV_PIXEL_M},
     }
     merged = OmegaConf.merge(OmegaConf.create(preset("small_cpu")), OmegaConf.create(sizes),
                              OmegaConf.create(CI_REFERENCES[reference]))

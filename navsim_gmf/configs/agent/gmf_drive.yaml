@@ -52,16 +52,16 @@ config:
   targets:
     num_trajectory_poses: 8
     max_agents: 30
-    agent_x_min: -32.0
-    agent_x_max: 32.0
-    agent_y_min: -32.0
-    agent_y_max: 32.0
+    agent_x_min: null
+    agent_x_max: null
+    agent_y_min: null
+    agent_y_max: null
     agent_names:
     - vehicle
-    bev_height: 128
-    bev_width: 256
+    bev_height: null
+    bev_width: null
     bev_pixel_size: 0.25
-    bev_radius: 32.0
+    bev_radius: null
     centerline_thickness: 2
     road_layers:
     - LANE
@@ -112,12 +112,8 @@ config:
         reference_prior: bearing
         half_fov_deg: 90.0
         prior_v: 0.5
-        bev_x_range_m:
-        - -32.0
-        - 32.0
-        bev_y_range_m:
-        - -32.0
-        - 32.0
+        bev_x_range_m: null
+        bev_y_range_m: null
         value_projection: auto
       bev_ssm:
         paths:
@@ -127,12 +123,8 @@ config:
         - multiscale
         positional_encoding: true
         pe:
-          x_range:
-          - -32.0
-          - 32.0
-          y_range:
-          - -32.0
-          - 32.0
+          x_range: null
+          y_range: null
           distance_min_wavelength: 2.0
           distance_max_wavelength: 128.0
           angle_max_harmonic: 32
@@ -189,10 +181,10 @@ config:
         se_reduction: 4
         se_min_hidden: 8
       self_attention:
-        image_token_height: 8
-        image_token_width: 32
-        lidar_token_height: 8
-        lidar_token_width: 8
+        image_token_height: null
+        image_token_width: null
+        lidar_token_height: null
+        lidar_token_width: null
         num_layers: 2
         num_heads: 4
         mlp_ratio: 4
@@ -209,41 +201,41 @@ config:
     bev_downsample_factor: 4
     use_image_feature: false
   neck:
-    bev_channels: 512
-    bev_token_height: 8
-    bev_token_width: 8
+    bev_channels: null
+    bev_token_height: null
+    bev_token_width: null
     status_dim: 8
     d_model: 256
     num_heads: 8
     d_ffn: 1024
     num_layers: 3
     dropout: 0.0
-    num_agents: 30
+    num_agents: null
   agent_head:
-    d_model: 256
+    d_model: null
     d_ffn: 1024
-    xy_range_m: 32.0
+    xy_range_m: null
   bev_head:
-    in_channels: 64
+    in_channels: null
     num_classes: 7
-    output_height: 128
-    output_width: 256
-    map_range_m: 32.0
-    target_pixel_size_m: 0.25
+    output_height: null
+    output_width: null
+    map_range_m: null
+    target_pixel_size_m: null
     mode: transfuser
   planner:
-    d_model: 256
+    d_model: null
     num_heads: 8
     d_ffn: 1024
     dropout: 0.1
     attention_dropout: 0.0
     num_layers: 2
     num_modes: 20
-    num_poses: 8
+    num_poses: null
     waypoint_embed_dim: 64
     waypoint_embed_space: metric
-    bev_channels: 64
-    bev_range_m: 32.0
+    bev_channels: null
+    bev_range_m: null
     bev_value: diffusiondrive
     cls_prior_prob: 0.01
     carry_query: false

@@ -15,6 +15,8 @@ but global: every cell sees every cell earlier in the raster or zigzag order thr
 
 from __future__ import annotations
 
+import dataclasses
+
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Tuple
 
@@ -203,6 +205,7 @@ class BEVSSMBlock(nn.Module):
 
     def __init__(self, config: BEVSSMConfig, channels: int) -> None:
         super().__init__()
+        config = dataclasses.replace(config, pe=config.pe.resolved())
         self.config = config
         self.channels = channels
         self.paths = config.paths

@@ -23,7 +23,8 @@ from torch import Tensor, nn
 
 from navsim_gmf.model.fusion.cross_attention import layer_norm_float32
 from navsim_gmf.ops.deformable import GRID_SCALE, GRID_SHIFT, flatten_levels, ms_deform_attn
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.geometry import NAVSIM_EXTENT_M, NAVSIM_GEOMETRY, fill_unset
+from navsim_gmf.validation import reject_non_finite, set_fields
 
 REFERENCE_PRIORS = ("bearing", "learned")
 VALUE_PROJECTIONS = ("auto", "before", "after")
@@ -67,9 +68,10 @@ class HCAConfig:
     half_fov_deg: float = 90.0
     # Vertical image coordinate of the prior (0 top, 1 bottom): 0.5 ~ the horizon of the crop.
     prior_v: float = IMAGE_CENTRE
-    # Metric extent (m) of the BEV grid along x (rows) and y (columns): LiDAR range +-32 m.
-    bev_x_range_m: Tuple[float, float] = (-32.0, 32.0)
-    bev_y_range_m: Tuple[float, float] = (-32.0, 32.0)
+    # Metric extent (m) of the BEV grid along x (rows) and y (columns): the LiDAR grid's, derived by
+    # GMFDriveConfig (NAVSIM's +-32 m when unset).
+    bev_x_range_m: Optional[Tuple[float, float]] = None
+    bev_y_range_m: Optional[Tuple[float, float]] = None
     # Order of the per-level 1x1 value projection and the sampling (same result up to rounding):
     # "before" projects every pixel then samples (Deformable DETR; the CUDA fast path applies);
     # "after" samples the raw map then projects the weighted samples; "auto" picks "after" for a
@@ -102,7 +104,7 @@ class HCAConfig:
             raise ValueError(
                 f"value_projection must be one of {VALUE_PROJECTIONS}, got {self.value_projection!r}"
             )
-        for name in ("bev_x_range_m", "bev_y_range_m"):
+        for name in set_fields(self, "bev_x_range_m", "bev_y_range_m"):
             bounds = tuple(float(v) for v in getattr(self, name))  # OmegaConf hands lists back
             if len(bounds) != 2:
                 raise ValueError(f"{name} must be (low, high), got {getattr(self, name)}")
@@ -112,13 +114,17 @@ class HCAConfig:
                 raise ValueError(f"{name} must be (low, high) with low < high, got {(low, high)}")
 
 
+    def resolved(self) -> "HCAConfig":  # noqa: D102
+        return fill_unset(self, {"bev_x_range_m": NAVSIM_GEOMETRY.x_range, "bev_y_range_m": NAVSIM_GEOMETRY.y_range})
+
+
 def bearing_reference_points(
     height: int,
     width: int,
     half_fov_deg: float,
     prior_v: float = IMAGE_CENTRE,
-    x_range_m: Tuple[float, float] = (-32.0, 32.0),
-    y_range_m: Tuple[float, float] = (-32.0, 32.0),
+    x_range_m: Tuple[float, float] = NAVSIM_EXTENT_M,
+    y_range_m: Tuple[float, float] = NAVSIM_EXTENT_M,
 ) -> Tensor:
     """Bearing prior of every BEV cell in the stitched image, (height * width, 2) float64 (u, v).
 
@@ -185,6 +191,7 @@ class HierarchicalDeformableCrossAttention(nn.Module):
 
     def __init__(self, config: HCAConfig, query_channels: int, level_channels: Sequence[int]) -> None:
         super().__init__()
+        config = config.resolved()
         if query_channels < 1:
             raise ValueError(f"query_channels must be >= 1, got {query_channels}")
         if len(level_channels) == 0 or any(c < 1 for c in level_channels):

@@ -25,12 +25,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Dict, Tuple
+from typing import Dict, Optional, Tuple
 
 import torch
 from torch import nn
 
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.geometry import NAVSIM_EXTENT_M, NAVSIM_GEOMETRY, fill_unset
+from navsim_gmf.validation import reject_non_finite, set_fields
 
 # Each frequency group holds (distance sin, angle sin, distance cos, angle cos).
 CHANNELS_PER_FREQUENCY = 4
@@ -44,8 +45,8 @@ CELL_CENTRE_OFFSET = 0.5
 # floor(v + 1/2): round half up, spelled out so the harmonics never depend on banker's rounding.
 ROUND_HALF_UP = 0.5
 
-DEFAULT_X_RANGE = (-32.0, 32.0)
-DEFAULT_Y_RANGE = (-32.0, 32.0)
+DEFAULT_X_RANGE = NAVSIM_EXTENT_M
+DEFAULT_Y_RANGE = NAVSIM_EXTENT_M
 DEFAULT_DISTANCE_MIN_WAVELENGTH = 2.0
 DEFAULT_DISTANCE_MAX_WAVELENGTH = 128.0
 DEFAULT_ANGLE_MAX_HARMONIC = 32
@@ -59,10 +60,10 @@ class PolarPEConfig:
     where the grid lies relative to the ego.
     """
 
-    # Metres covered along x (rows), (behind, ahead); NAVSIM's LiDAR grid is +-32 m.
-    x_range: Tuple[float, float] = DEFAULT_X_RANGE
-    # Metres covered along y (columns), (right, left).
-    y_range: Tuple[float, float] = DEFAULT_Y_RANGE
+    # Metres covered along x (rows), (behind, ahead), and along y (columns), (right, left): the LiDAR
+    # grid's, derived by GMFDriveConfig (NAVSIM's +-32 m when unset).
+    x_range: Optional[Tuple[float, float]] = None
+    y_range: Optional[Tuple[float, float]] = None
     # Shortest distance wavelength, metres: 2 m resolves about two cells of the finest 1 m/cell map.
     distance_min_wavelength: float = DEFAULT_DISTANCE_MIN_WAVELENGTH
     # Longest distance wavelength, metres: above twice the 45 m corner distance, so the
@@ -75,7 +76,7 @@ class PolarPEConfig:
 
     def __post_init__(self) -> None:
         reject_non_finite(self)
-        for name in ("x_range", "y_range"):
+        for name in set_fields(self, "x_range", "y_range"):
             low_high = tuple(getattr(self, name))
             if len(low_high) != 2 or not low_high[0] < low_high[1]:
                 raise ValueError(f"PolarPEConfig.{name} must be (low, high) with low < high, got {low_high}")
@@ -92,6 +93,9 @@ class PolarPEConfig:
         if int(self.angle_max_harmonic) != self.angle_max_harmonic or self.angle_max_harmonic < 1:
             raise ValueError(f"PolarPEConfig.angle_max_harmonic must be an integer >= 1, got {self.angle_max_harmonic}")
         self.angle_max_harmonic = int(self.angle_max_harmonic)
+
+    def resolved(self) -> "PolarPEConfig":  # noqa: D102
+        return fill_unset(self, {"x_range": NAVSIM_GEOMETRY.x_range, "y_range": NAVSIM_GEOMETRY.y_range})
 
 
 def cell_centres(
@@ -218,6 +222,7 @@ class BEVPolarPositionalEncoding(nn.Module):
 
     def __init__(self, config: PolarPEConfig, channels: int) -> None:
         super().__init__()
+        config = config.resolved()
         if channels < CHANNELS_PER_FREQUENCY or channels % CHANNELS_PER_FREQUENCY:
             raise ValueError(f"channels must be a positive multiple of {CHANNELS_PER_FREQUENCY}, got {channels}")
         self.config = config

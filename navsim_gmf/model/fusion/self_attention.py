@@ -20,21 +20,24 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from navsim_gmf.model.fusion.cross_attention import layer_norm_float32, multi_head_attention
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.geometry import NAVSIM_GEOMETRY, RESNET_OUTPUT_STRIDE, fill_unset
+from navsim_gmf.validation import reject_non_finite, require_at_least, set_fields
 
 MLP_ACTIVATIONS = ("relu", "gelu")
+# TransFuser's stitched camera input (H, W), whose stride-32 grid is its 8 x 32 camera tokens.
+TRANSFUSER_CAMERA_SIZE = (256, 1024)
 
 
 @dataclass
 class SelfAttentionFusionConfig:
     """TransFuser's GPT fusion block (defaults are TransFuser's)."""
 
-    # Camera token grid after average pooling (rows, columns): 256/32 x 1024/32.
-    image_token_height: int = 8
-    image_token_width: int = 32
-    # LiDAR token grid after average pooling: 256/32 x 256/32.
-    lidar_token_height: int = 8
-    lidar_token_width: int = 8
+    # Camera and LiDAR token grids after average pooling (rows, columns): the stride-32 grid of each
+    # input, derived by GMFDriveConfig (TransFuser's 256/32 x 1024/32 and 256/32 x 256/32 when unset).
+    image_token_height: Optional[int] = None
+    image_token_width: Optional[int] = None
+    lidar_token_height: Optional[int] = None
+    lidar_token_width: Optional[int] = None
     # Transformer depth, heads and MLP expansion.
     num_layers: int = 2
     num_heads: int = 4
@@ -52,10 +55,8 @@ class SelfAttentionFusionConfig:
 
     def __post_init__(self) -> None:
         reject_non_finite(self)
-        for name in ("image_token_height", "image_token_width", "lidar_token_height", "lidar_token_width",
-                     "num_layers", "num_heads", "mlp_ratio"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        require_at_least(self, 1, "num_layers", "num_heads", "mlp_ratio", *set_fields(
+            self, "image_token_height", "image_token_width", "lidar_token_height", "lidar_token_width"))
         if self.mlp_activation not in MLP_ACTIVATIONS:
             raise ValueError(f"mlp_activation must be one of {MLP_ACTIVATIONS}, got {self.mlp_activation!r}")
         for name in ("embedding_dropout", "attention_dropout", "residual_dropout"):
@@ -67,6 +68,13 @@ class SelfAttentionFusionConfig:
             )
         if self.init_std <= 0:
             raise ValueError(f"init_std must be > 0, got {self.init_std}")
+
+    def resolved(self) -> "SelfAttentionFusionConfig":  # noqa: D102
+        lidar_rows, lidar_columns = NAVSIM_GEOMETRY.token_grid
+        return fill_unset(self, {
+            "image_token_height": TRANSFUSER_CAMERA_SIZE[0] // RESNET_OUTPUT_STRIDE,
+            "image_token_width": TRANSFUSER_CAMERA_SIZE[1] // RESNET_OUTPUT_STRIDE,
+            "lidar_token_height": lidar_rows, "lidar_token_width": lidar_columns})
 
 
 class _SelfAttentionLayer(nn.Module):
@@ -133,6 +141,7 @@ class SelfAttentionFusion(nn.Module):
 
     def __init__(self, config: SelfAttentionFusionConfig, image_channels: int, lidar_channels: int) -> None:
         super().__init__()
+        config = config.resolved()
         if image_channels < 1 or lidar_channels < 1:
             raise ValueError(
                 f"image_channels and lidar_channels must be >= 1, got {image_channels}, {lidar_channels}"

@@ -35,9 +35,27 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from navsim_gmf.model.heads import Float32LayerNorm, Float32MultiheadAttention, clones, float32_or_wider
+from navsim_gmf.geometry import NAVSIM_GEOMETRY, fill_unset
+from navsim_gmf.model.heads import (
+    FPN_BEV_CHANNELS,
+    TRANSFUSER_D_MODEL,
+    Float32LayerNorm,
+    Float32MultiheadAttention,
+    clones,
+    float32_or_wider,
+)
 from navsim_gmf.model.planner.diffusion import DiffusionConfig, TruncatedDiffusion
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.validation import (
+    config_error,
+    reject_non_finite,
+    require_at_least,
+    require_divisible,
+    require_fraction,
+    require_non_negative,
+    require_one_of,
+    require_positive,
+    set_fields,
+)
 
 XY_DIMS = 2
 POSE_DIMS = 3  # x, y, heading
@@ -61,14 +79,16 @@ TIME_MLP_EXPANSION = 4
 CLS_HIDDEN_BLOCKS = 2
 REG_HIDDEN_LAYERS = 2
 CONV3_PADDING = 1
+# NAVSIM's trajectory: 8 poses (4 s at 0.5 s).
+NAVSIM_NUM_POSES = 8
 
 
 @dataclass
 class PlannerConfig:
     """Truncated-diffusion planner (decoder) configuration; defaults are DiffusionDrive's."""
 
-    # Width of the trajectory queries; 256 as DiffusionDrive / TransFuser (must equal the neck's).
-    d_model: int = 256
+    # Width of the trajectory queries: the neck's d_model (derived by GMFDriveConfig; 256 unset).
+    d_model: Optional[int] = None
     # Heads of the agent / ego cross-attention.
     num_heads: int = 8
     # FFN width of each decoder layer.
@@ -80,18 +100,20 @@ class PlannerConfig:
     attention_dropout: float = 0.0
     # Cascade depth; 2 as DiffusionDrive (every layer supervised).
     num_layers: int = 2
-    # K anchors and P waypoints; checked against the anchors given to the planner.
+    # K anchors and P waypoints; checked against the anchors given to the planner. num_poses is the
+    # trajectory target's (derived; 8 unset).
     num_modes: int = 20
-    num_poses: int = 8
+    num_poses: Optional[int] = None
     # Channels of the sine embedding of one waypoint (half for y, half for x); 64 as DiffusionDrive.
     waypoint_embed_dim: int = 64
     # Coordinates the waypoint sine embedding sees: "metric" (metres, as DiffusionDrive, whose finest
     # period is 1 m) or "normalised" (the [-1, 1] diffusion space, finest period about 28 m: too
     # coarse to tell waypoints a metre apart; kept for ablation, see docs/planner.md).
     waypoint_embed_space: str = "metric"
-    # Channels of the FPN BEV map and its metric half-extent (m).
-    bev_channels: int = 64
-    bev_range_m: float = 32.0
+    # Channels of the FPN BEV map (the backbone's bev_channels) and its metric half extent (the LiDAR
+    # grid's): both derived (64 and 32 m unset).
+    bev_channels: Optional[int] = None
+    bev_range_m: Optional[float] = None
     # The BEV value map the decoder samples: one of BEV_VALUE_MODES.
     bev_value: str = BEV_VALUE_DIFFUSIONDRIVE
     # Prior probability of every mode at init: the classification bias starts at -log((1 - p) / p)
@@ -121,37 +143,31 @@ class PlannerConfig:
 
     def __post_init__(self) -> None:
         reject_non_finite(self)
-        for name in ("d_model", "num_heads", "d_ffn", "num_layers", "num_modes", "num_poses",
-                     "waypoint_embed_dim", "bev_channels", "sampling_heads", "sampling_points"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.status_dim < 0:
-            raise ValueError(f"status_dim must be >= 0, got {self.status_dim}")
-        if self.d_model % self.num_heads != 0:
-            raise ValueError(f"d_model ({self.d_model}) must be divisible by num_heads ({self.num_heads})")
-        if self.d_model % self.sampling_heads != 0:
-            raise ValueError(f"d_model ({self.d_model}) must be divisible by sampling_heads ({self.sampling_heads})")
-        if self.d_model % SIN_COS != 0 or self.d_model < MIN_TIMESTEP_EMBED_DIM:
-            raise ValueError(f"d_model must be even and >= {MIN_TIMESTEP_EMBED_DIM} (sinusoidal timestep embedding), got {self.d_model}")
+        require_at_least(self, 1, "num_heads", "d_ffn", "num_layers", "num_modes", "waypoint_embed_dim",
+                         "sampling_heads", "sampling_points", *set_fields(self, "d_model", "num_poses", "bev_channels"))
+        require_non_negative(self, "status_dim", "offset_init_radius_m")
+        if self.d_model is not None:
+            require_divisible(self, "d_model", "num_heads")
+            require_divisible(self, "d_model", "sampling_heads")
+            if self.d_model % SIN_COS != 0 or self.d_model < MIN_TIMESTEP_EMBED_DIM:
+                raise config_error(self, "d_model", f"even and >= {MIN_TIMESTEP_EMBED_DIM} (sinusoidal timestep embedding)")
         if self.waypoint_embed_dim % (XY_DIMS * SIN_COS) != 0:
-            raise ValueError(f"waypoint_embed_dim must be divisible by 4, got {self.waypoint_embed_dim}")
-        if self.waypoint_embed_space not in WAYPOINT_EMBED_SPACES:
-            raise ValueError(f"waypoint_embed_space must be one of {WAYPOINT_EMBED_SPACES}, got {self.waypoint_embed_space!r}")
-        if self.bev_value not in BEV_VALUE_MODES:
-            raise ValueError(f"bev_value must be one of {BEV_VALUE_MODES}, got {self.bev_value!r}")
-        for name in ("dropout", "attention_dropout"):
-            if not 0.0 <= getattr(self, name) < 1.0:
-                raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
+            raise config_error(self, "waypoint_embed_dim", "divisible by 4")
+        require_one_of(self, "waypoint_embed_space", WAYPOINT_EMBED_SPACES)
+        require_one_of(self, "bev_value", BEV_VALUE_MODES)
+        require_fraction(self, "dropout", "attention_dropout")
         if not 0.0 < self.cls_prior_prob < 1.0:
-            raise ValueError(f"cls_prior_prob must be in (0, 1), got {self.cls_prior_prob}")
-        if not self.bev_range_m > 0:
-            raise ValueError(f"bev_range_m must be > 0, got {self.bev_range_m}")
+            raise config_error(self, "cls_prior_prob", "in (0, 1)")
+        require_positive(self, *set_fields(self, "bev_range_m"))
         if not self.learn_offsets and self.sampling_points != 1:
-            raise ValueError(f"sampling_points must be 1 when learn_offsets is False, got {self.sampling_points}")
-        if not self.offset_init_radius_m >= 0:
-            raise ValueError(f"offset_init_radius_m must be >= 0, got {self.offset_init_radius_m}")
+            raise config_error(self, "sampling_points", "1 when learn_offsets is False")
         if isinstance(self.diffusion, Mapping):  # Hydra/OmegaConf may hand a plain mapping
             self.diffusion = DiffusionConfig(**self.diffusion)
+
+    def resolved(self) -> "PlannerConfig":
+        """Unset derived fields at their NAVSIM / DiffusionDrive values (a planner built on its own)."""
+        return fill_unset(self, {"d_model": TRANSFUSER_D_MODEL, "num_poses": NAVSIM_NUM_POSES,
+                                 "bev_channels": FPN_BEV_CHANNELS, "bev_range_m": NAVSIM_GEOMETRY.half_extent})
 
 
 # ----------------------------------------------------------------------------------------------
@@ -251,6 +267,7 @@ class PlannerBEVValue(nn.Module):
 
     def __init__(self, config: PlannerConfig) -> None:
         super().__init__()
+        config = config.resolved()
         self.mode = config.bev_value
         d_model = config.d_model
         if self.mode == BEV_VALUE_DIFFUSIONDRIVE:
@@ -288,6 +305,7 @@ class TrajectoryBEVSampler(nn.Module):
 
     def __init__(self, config: PlannerConfig) -> None:
         super().__init__()
+        config = config.resolved()
         self.config = config
         heads, points, poses = config.sampling_heads, config.sampling_points, config.num_poses
         d_model = config.d_model
@@ -397,6 +415,7 @@ class TrajectoryDecoderLayer(nn.Module):
 
     def __init__(self, config: PlannerConfig) -> None:
         super().__init__()
+        config = config.resolved()
         d_model, cfg = config.d_model, config
         self.config = config
         self.bev_sampler = TrajectoryBEVSampler(config)
@@ -457,6 +476,7 @@ class TruncatedDiffusionPlanner(nn.Module):
 
     def __init__(self, config: PlannerConfig, anchors: torch.Tensor) -> None:
         super().__init__()
+        config = config.resolved()
         anchors = torch.as_tensor(np.asarray(anchors) if not torch.is_tensor(anchors) else anchors)
         expected = (config.num_modes, config.num_poses, XY_DIMS)
         if tuple(anchors.shape) != expected:
