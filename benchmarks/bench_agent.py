@@ -20,7 +20,7 @@ from typing import Any, Dict, List
 import torch
 
 from navsim_gmf.agent import GMFDriveAgent
-from navsim_gmf.presets import preset
+from navsim_gmf.tools.presets import preset
 
 GMF_VARIANT, BASELINE_VARIANT = "gmf", "sa"
 NUM_STATUS = 8

@@ -231,7 +231,7 @@ def _ours_beside(model: nn.Module, overrides: dict, features: dict):
 
 
 def run_demo(args, setting) -> None:
-    from navsim_gmf.demo import DemoConfig, agent_overrides, batch_of, constant_velocity_trajectories, l2_at_horizons
+    from navsim_gmf.tools.demo import DemoConfig, agent_overrides, batch_of, constant_velocity_trajectories, l2_at_horizons
     from navsim_gmf.losses import nearest_anchor
     from navsim_gmf.optim import OptimizerConfig, _cosine_factor
 

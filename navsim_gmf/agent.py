@@ -18,7 +18,7 @@ from navsim_gmf import navsim_api
 from navsim_gmf.callbacks import LossComponentsLogger, VisualizationCallback
 from navsim_gmf.checkpoint import load_checkpoint, warm_start
 from navsim_gmf.config import PLAN_FAILURE_RAISE, GMFDriveConfig, resolve_config
-from navsim_gmf.errors import UserInputError
+from navsim_gmf.common.errors import UserInputError
 from navsim_gmf.features.builders import GMFFeatureBuilder, GMFTargetBuilder
 from navsim_gmf.losses import compute_losses
 from navsim_gmf.model.gmf_drive import GMFDriveModel

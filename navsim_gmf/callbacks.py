@@ -59,7 +59,7 @@ FILENAME_FORMAT = "val_epoch{epoch:03d}_sample{index}.png"
 
 
 class VisualizationCallback(pl.Callback):
-    """Draws validation samples through :func:`navsim_gmf.viz.save_sample_figure` after each validation epoch.
+    """Draws validation samples through :func:`navsim_gmf.visualization.save_sample_figure` after each validation epoch.
 
     The first ``num_samples`` samples of the first validation batch are kept (detached, on the CPU) and
     drawn with the module's current weights: ``<dir>/val_epoch<E>_sample<i>.png``, where ``dir`` is
@@ -113,7 +113,7 @@ class VisualizationCallback(pl.Callback):
 
     def draw(self, pl_module: Any, batch: Any, folder: Path, epoch: int) -> List[Path]:
         """Predict on ``batch`` (features, targets) and write one PNG per sample."""
-        from navsim_gmf import viz
+        from navsim_gmf import visualization as viz
 
         features, targets = (batch[0], batch[1]) if isinstance(batch, (tuple, list)) else (batch, {})
         agent = getattr(pl_module, "agent", pl_module)

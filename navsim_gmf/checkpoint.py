@@ -23,7 +23,7 @@ from typing import Dict, List, Mapping, Sequence, Tuple, Union
 import torch
 from torch import nn
 
-from navsim_gmf.errors import UserInputError
+from navsim_gmf.common.errors import UserInputError
 
 # NAVSIM's AgentLightningModule stores the agent as ``self.agent``: every key starts with this.
 LIGHTNING_AGENT_PREFIX = "agent."

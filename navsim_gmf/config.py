@@ -31,7 +31,7 @@ from navsim_gmf.model.heads import (
 )
 from navsim_gmf.model.planner.decoder import PlannerConfig
 from navsim_gmf.optim import OptimizerConfig
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.common.validation import reject_non_finite
 
 # compute_trajectory's answers to an input or output it cannot plan with (GMFDriveConfig.plan_failure_policy).
 PLAN_FAILURE_FALLBACK, PLAN_FAILURE_RAISE = "fallback", "raise"

@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from scipy.optimize import linear_sum_assignment
 
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.common.validation import reject_non_finite
 
 XY_DIMS = 2
 AGENT_XY = slice(0, 2)

@@ -8,7 +8,7 @@ from typing import Dict, Iterable, List
 
 import torch
 
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.common.validation import reject_non_finite
 
 SCHEDULES = ("step", "cosine", "constant")
 

@@ -14,7 +14,7 @@ from navsim_gmf.checkpoint import CheckpointMismatchError
 from navsim_gmf.config import resolve_config
 from navsim_gmf.model.fusion.registry import FUSION_VARIANTS
 from navsim_gmf.model.planner.anchors import save_anchors
-from navsim_gmf.presets import preset
+from navsim_gmf.tools.presets import preset
 
 BATCH = 2
 

@@ -3,7 +3,7 @@
 Skipped without NAVSIM. Run in the NAVSIM venv (docs/navsim_smoke.md):
     PYTHONPATH=$NAVSIM_V11:. $NAVSIM_PY -m pytest tests/test_agent_navsim.py -q
     PYTHONPATH=$NAVSIM_MAIN:. $NAVSIM_PY -m pytest tests/test_agent_navsim.py -q
-Everything runs on a one-log synthetic split (navsim_gmf.synth) read by NAVSIM's own SceneLoader,
+Everything runs on a one-log synthetic split (navsim_gmf.tools.synth) read by NAVSIM's own SceneLoader,
 Dataset and map API, plus one hand-built full-resolution AgentInput.
 """
 
@@ -26,8 +26,8 @@ from hydra.utils import instantiate  # noqa: E402
 
 from navsim_gmf import navsim_api  # noqa: E402
 from navsim_gmf.agent import GMFDriveAgent  # noqa: E402
-from navsim_gmf.presets import preset  # noqa: E402
-from navsim_gmf.smoke import preset_overrides  # noqa: E402
+from navsim_gmf.tools.presets import preset  # noqa: E402
+from navsim_gmf.tools.smoke import preset_overrides  # noqa: E402
 
 pytestmark = pytest.mark.navsim
 
@@ -79,7 +79,7 @@ def scene_loader(split, sensor_config) -> Any:
 
 @pytest.fixture(scope="module")
 def split(tmp_path_factory):
-    synth = pytest.importorskip("navsim_gmf.synth")
+    synth = pytest.importorskip("navsim_gmf.tools.synth")
     root = tmp_path_factory.mktemp("navsim_split")
     info = synth.generate_split(root, split=SPLIT, num_logs=1, frames_per_log=NUM_FRAMES, seed=SYNTH_SEED,
                                 image_size=SYNTH_IMAGE_SIZE)
@@ -261,7 +261,7 @@ CONFIG_PACKAGE = "navsim.planning.script.config"
 
 
 def test_smoke_command_lines_compose_in_navsim_hydra_configs(tmp_path, monkeypatch):
-    smoke = pytest.importorskip("navsim_gmf.smoke")
+    smoke = pytest.importorskip("navsim_gmf.tools.smoke")
     monkeypatch.setenv("NAVSIM_EXP_ROOT", str(tmp_path))
     monkeypatch.setenv("OPENSCENE_DATA_ROOT", str(tmp_path))
     package = smoke.locate_navsim(None)
@@ -293,7 +293,7 @@ def test_smoke_command_lines_compose_in_navsim_hydra_configs(tmp_path, monkeypat
 
 
 def test_anchors_from_a_split_through_navsim_scene_loader(split, tmp_path):
-    from navsim_gmf.cli import main
+    from navsim_gmf.tools.cli import main
     from navsim_gmf.model.planner.anchors import load_anchors
 
     trajectories = navsim_api.split_future_trajectories("mini", split.logs_path)

@@ -18,7 +18,7 @@ from navsim_gmf.checkpoint import (
     read_state_dict,
     warm_start,
 )
-from navsim_gmf.cli import main as cli_main
+from navsim_gmf.tools.cli import main as cli_main
 from navsim_gmf.model.heads import Float32MultiheadAttention, TransformerDecoderLayer
 
 D = 16
@@ -116,7 +116,7 @@ def test_warm_start_loads_what_matches_and_reports(tmp_path):
 
 def test_agent_init_from_warm_starts_and_respects_its_own_anchors(tmp_path):
     from navsim_gmf.agent import GMFDriveAgent
-    from navsim_gmf.presets import preset
+    from navsim_gmf.tools.presets import preset
 
     overrides = dict(preset("small_cpu"), use_builtin_anchors=True)
     donor = GMFDriveAgent(overrides)

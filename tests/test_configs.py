@@ -11,7 +11,7 @@ from hydra.plugins.search_path_plugin import SearchPathPlugin
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
-from navsim_gmf.ablations import ABLATION_ROWS, CONFIG_DIR, DIFFUSIONDRIVE_ROW, ablation_config, rendered_files
+from navsim_gmf.tools.ablations import ABLATION_ROWS, CONFIG_DIR, DIFFUSIONDRIVE_ROW, ablation_config, rendered_files
 from navsim_gmf.config import resolve_config
 from navsim_gmf.features.pillars import PillarConfig
 from navsim_gmf.model.fusion.registry import PAPER_ABLATIONS, PAPER_SYSTEM_ROWS
@@ -23,7 +23,7 @@ def test_shipped_yaml_matches_the_dataclasses():
     stale = sorted(name for name in expected if shipped.get(name) != expected[name])
     extra = sorted(set(shipped) - set(expected))
     assert not stale and not extra, (
-        f"stale {stale} / unknown {extra}: run `python -m navsim_gmf.ablations` to regenerate"
+        f"stale {stale} / unknown {extra}: run `python -m navsim_gmf.tools.ablations` to regenerate"
     )
 
 
@@ -153,7 +153,7 @@ def test_an_asymmetric_grid_is_refused_by_name():
 
 def test_a_40_m_agent_plans(tmp_path):
     from navsim_gmf.agent import GMFDriveAgent
-    from navsim_gmf.presets import preset
+    from navsim_gmf.tools.presets import preset
 
     overrides = preset("small_cpu")
     overrides["features"]["pillars"].update(x_min=-40.0, x_max=40.0, y_min=-40.0, y_max=40.0, resolution=1.25)

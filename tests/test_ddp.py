@@ -21,7 +21,7 @@ from torch.distributed.algorithms.ddp_comm_hooks import default_hooks
 from torch.nn.parallel import DistributedDataParallel
 
 from navsim_gmf.agent import GMFDriveAgent
-from navsim_gmf.presets import preset
+from navsim_gmf.tools.presets import preset
 
 WORLD_SIZE = 2
 BATCH_PER_RANK = 1  # CPU time: one sample per rank is enough to tell the ranks apart

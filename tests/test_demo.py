@@ -11,7 +11,7 @@ import torch
 
 pytest.importorskip("shapely")
 
-from navsim_gmf import demo  # noqa: E402
+from navsim_gmf.tools import demo  # noqa: E402
 
 
 def test_constant_velocity_exact():

@@ -23,7 +23,7 @@ dd_loss = pytest.importorskip("navsim.agents.diffusiondrive.transfuser_loss")
 dd_features = pytest.importorskip("navsim.agents.diffusiondrive.transfuser_features")
 navsim_dataclasses = pytest.importorskip("navsim.common.dataclasses")
 
-from navsim_gmf.ablations import DIFFUSIONDRIVE_ROW, ablation_config  # noqa: E402
+from navsim_gmf.tools.ablations import DIFFUSIONDRIVE_ROW, ablation_config  # noqa: E402
 from navsim_gmf.agent import GMFDriveAgent  # noqa: E402
 from navsim_gmf.checkpoint import convert_state_dict, import_checkpoint  # noqa: E402
 from navsim_gmf.features.builders import GMFFeatureBuilder  # noqa: E402

@@ -20,26 +20,26 @@ import torch
 from safetensors.torch import save_file
 
 from navsim_gmf.agent import GMFDriveAgent, PlanningError
-from navsim_gmf.atomic import OutputExistsError
+from navsim_gmf.common.atomic import OutputExistsError
 from navsim_gmf.checkpoint import CheckpointError, load_checkpoint, read_state_dict, warm_start
-from navsim_gmf.cli import main as cli_main
+from navsim_gmf.tools.cli import main as cli_main
 from navsim_gmf.config import resolve_config
 from navsim_gmf.features.builders import FeatureConfig, GMFFeatureBuilder, future_poses_of_scene
 from navsim_gmf.features.camera import CameraConfig, stitch_front_cameras
 from navsim_gmf.features.pillars import PillarConfig, compute_pillar_features, compute_pillar_features_ref
 from navsim_gmf.features.targets import TargetConfig, agent_targets
 from navsim_gmf.model.planner.anchors import load_anchors, save_anchors, trajectories_from_cache
-from navsim_gmf.presets import preset
-from navsim_gmf.safe_pickle import UnsafePickleError
-from navsim_gmf.submission import (
+from navsim_gmf.tools.presets import preset
+from navsim_gmf.common.safe_pickle import UnsafePickleError
+from navsim_gmf.tools.submission import (
     DEFAULT_NUM_POSES,
     PickledRecord,
     SAMPLING_CLASS_PATH,
     TRAJECTORY_CLASS_PATH,
     validate_submission,
 )
-from navsim_gmf.synth import IncompleteSplitError, generate_split
-from navsim_gmf.synth.reader import SynthSceneLoader
+from navsim_gmf.tools.synth import IncompleteSplitError, generate_split
+from navsim_gmf.tools.synth.reader import SynthSceneLoader
 
 CAMERAS = ("cam_f0", "cam_l0", "cam_l1", "cam_l2", "cam_r0", "cam_r1", "cam_r2", "cam_b0")
 
@@ -261,7 +261,7 @@ def test_anchor_files_get_normal_permissions_and_empty_files_a_clear_message(tmp
 
 
 def test_demo_refuses_a_non_empty_folder(tmp_path):
-    from navsim_gmf.demo import DemoConfig, run_demo
+    from navsim_gmf.tools.demo import DemoConfig, run_demo
 
     (tmp_path / "earlier.txt").write_text("an earlier run")
     with pytest.raises(OutputExistsError, match="--overwrite"):
@@ -310,7 +310,7 @@ def test_cli_input_errors_are_one_line_and_exit_2(tmp_path, capsys):
 
 
 def test_cli_shows_no_traceback_in_a_real_process(tmp_path):
-    result = subprocess.run([sys.executable, "-m", "navsim_gmf.cli", "import-checkpoint", "--from", "diffusiondrive",
+    result = subprocess.run([sys.executable, "-m", "navsim_gmf.tools.cli", "import-checkpoint", "--from", "diffusiondrive",
                              str(tmp_path / "absent.ckpt"), "--out", str(tmp_path / "x.safetensors")],
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 2 and "Traceback" not in result.stderr

@@ -11,7 +11,7 @@ import types
 import numpy as np
 import pytest
 
-from navsim_gmf.submission import (
+from navsim_gmf.tools.submission import (
     SubmissionError,
     load_submission,
     read_token_file,

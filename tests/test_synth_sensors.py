@@ -1,13 +1,13 @@
-"""LiDAR ray casting, the .pcd format and the camera rig / renderer of navsim_gmf.synth."""
+"""LiDAR ray casting, the .pcd format and the camera rig / renderer of navsim_gmf.tools.synth."""
 
 import numpy as np
 import pytest
 
-from navsim_gmf.synth.cameras import (
+from navsim_gmf.tools.synth.cameras import (
     CAMERA_NAMES, NEAR_PLANE_M, ROAD_RGB, CameraConfig, GroundScene, build_camera_rig, clip_polygon_near,
     decode_jpeg, encode_jpeg, project_points, render_camera,
 )
-from navsim_gmf.synth.lidar import (
+from navsim_gmf.tools.synth.lidar import (
     NO_HIT, PCD_FIELDS, LidarConfig, decode_pcd, encode_pcd, intersect_boxes, intersect_boxes_ref,
     intersect_plane, ray_directions, scan,
 )
@@ -147,8 +147,8 @@ def test_render_shows_box_and_road_where_projected():
 def test_surface_raster_agrees_with_exact_geometry():
     import shapely
 
-    from navsim_gmf.synth.roadmap import MapConfig, build_road_map
-    from navsim_gmf.synth.writer import PAINT_HALF_WIDTH_M, SURFACE_RASTER_RES_M, _MapIndex
+    from navsim_gmf.tools.synth.roadmap import MapConfig, build_road_map
+    from navsim_gmf.tools.synth.writer import PAINT_HALF_WIDTH_M, SURFACE_RASTER_RES_M, _MapIndex
 
     index = _MapIndex(build_road_map(MapConfig(grid_size=(2, 2))))
     rng = np.random.default_rng(2)

@@ -9,14 +9,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from navsim_gmf.synth import generate_split, synth_main
-from navsim_gmf.synth.cameras import CAMERA_NAMES
-from navsim_gmf.synth.lidar import LidarConfig, decode_pcd
-from navsim_gmf.synth.nuplan_map import GpkgConfig, gpkg_path
-from navsim_gmf.synth.reader import SemanticMapLayer, SynthSceneLoader, absolute_to_relative_poses
-from navsim_gmf.synth.roadmap import MAP_LOCATION_EPSG, MapConfig
-from navsim_gmf.synth.world import WorldConfig
-from navsim_gmf.synth.writer import ANNOTATION_KEYS, FRAME_KEYS
+from navsim_gmf.tools.synth import generate_split, synth_main
+from navsim_gmf.tools.synth.cameras import CAMERA_NAMES
+from navsim_gmf.tools.synth.lidar import LidarConfig, decode_pcd
+from navsim_gmf.tools.synth.nuplan_map import GpkgConfig, gpkg_path
+from navsim_gmf.tools.synth.reader import SemanticMapLayer, SynthSceneLoader, absolute_to_relative_poses
+from navsim_gmf.tools.synth.roadmap import MAP_LOCATION_EPSG, MapConfig
+from navsim_gmf.tools.synth.world import WorldConfig
+from navsim_gmf.tools.synth.writer import ANNOTATION_KEYS, FRAME_KEYS
 
 FRAMES = 16
 IMAGE = (72, 128)

@@ -1,10 +1,10 @@
-"""Road network geometry and the expert of navsim_gmf.synth."""
+"""Road network geometry and the expert of navsim_gmf.tools.synth."""
 
 import numpy as np
 import pytest
 
-from navsim_gmf.synth.roadmap import MapConfig, build_road_map
-from navsim_gmf.synth.world import (
+from navsim_gmf.tools.synth.roadmap import MapConfig, build_road_map
+from navsim_gmf.tools.synth.world import (
     EGO_LENGTH_M, EGO_REAR_AXLE_TO_CENTER_M, ExpertConfig, WorldConfig, simulate_log,
 )
 

@@ -15,7 +15,7 @@ import torch
 tf_model = pytest.importorskip("navsim.agents.transfuser.transfuser_model")
 tf_config = pytest.importorskip("navsim.agents.transfuser.transfuser_config")
 
-from navsim_gmf.ablations import DIFFUSIONDRIVE_ROW, ablation_config  # noqa: E402
+from navsim_gmf.tools.ablations import DIFFUSIONDRIVE_ROW, ablation_config  # noqa: E402
 from navsim_gmf.agent import GMFDriveAgent  # noqa: E402
 from navsim_gmf.checkpoint import convert_state_dict  # noqa: E402
 

@@ -1,4 +1,4 @@
-"""Every float field of every configuration refuses NaN and inf (navsim_gmf.validation)."""
+"""Every float field of every configuration refuses NaN and inf (navsim_gmf.common.validation)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pathlib
 import pytest
 
 import navsim_gmf
-from navsim_gmf import validation
+from navsim_gmf.common import validation
 
 PACKAGE = pathlib.Path(navsim_gmf.__file__).parent
 

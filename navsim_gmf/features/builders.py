@@ -48,7 +48,7 @@ from navsim_gmf.navsim_api import (
     AbstractTargetBuilder,
     build_sensor_config,
 )
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.common.validation import reject_non_finite
 
 FEATURE_BUILDER_NAME = "gmf_drive_feature"
 TARGET_BUILDER_NAME = "gmf_drive_target"

@@ -19,7 +19,7 @@ from typing import Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.common.validation import reject_non_finite
 
 # TransFuser's crop on NAVSIM's 1920 x 1080 cameras, kept as fractions for other sizes.
 REFERENCE_IMAGE_HEIGHT = 1080

@@ -32,7 +32,7 @@ from typing import Any, Dict, List, Tuple
 
 import numpy as np
 
-from navsim_gmf.validation import reject_non_finite, require_less, require_positive
+from navsim_gmf.common.validation import reject_non_finite, require_less, require_positive
 
 try:  # numba is a declared dependency; the numpy path keeps the module usable without it.
     import numba

@@ -36,7 +36,7 @@ from shapely import affinity
 
 from navsim_gmf.navsim_api import SemanticMapLayer, make_point
 from navsim_gmf.geometry import NAVSIM_GEOMETRY, NAVSIM_RESOLUTION_M, BEVGeometry, fill_unset
-from navsim_gmf.validation import reject_non_finite, require_at_least, require_less, require_positive
+from navsim_gmf.common.validation import reject_non_finite, require_at_least, require_less, require_positive
 
 # Box layout of NAVSIM Annotations.boxes (BoundingBoxIndex): x, y, z, length, width, height, heading.
 BOX_SIZE = 7

@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from navsim_gmf.model.fusion.registry import FusionConfig, build_fusion_stage
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.common.validation import reject_non_finite
 
 NUM_STAGES = 4
 # ResNet-style encoders halve the resolution five times (stem conv, max-pool, stages 2..4).

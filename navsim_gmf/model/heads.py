@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from navsim_gmf.geometry import NAVSIM_GEOMETRY, fill_unset
-from navsim_gmf.validation import (
+from navsim_gmf.common.validation import (
     reject_non_finite,
     require_at_least,
     require_divisible,

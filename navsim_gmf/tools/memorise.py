@@ -173,7 +173,7 @@ def ci_overrides(reference: str) -> Dict[str, Any]:
     """The small_cpu preset at the CI guard's sizes, for "diffusiondrive" or "gmf_drive"."""
     from omegaconf import OmegaConf
 
-    from navsim_gmf.presets import preset
+    from navsim_gmf.tools.presets import preset
 
     if reference not in CI_REFERENCES:
         raise KeyError(f"unknown reference {reference!r}; known: {sorted(CI_REFERENCES)}")
@@ -272,7 +272,7 @@ def memorise_main(argv: Optional[Sequence[str]] = None) -> int:
     """``navsim-gmf memorise [--ci REFERENCE | --preset small_cpu] [--set key=value ...]``."""
     from omegaconf import OmegaConf
 
-    from navsim_gmf.presets import preset
+    from navsim_gmf.tools.presets import preset
 
     parser = argparse.ArgumentParser(prog="navsim-gmf memorise", description=__doc__.split("\n\n")[0])
     parser.add_argument("--preset", default="small_cpu", help="named override set (default: small_cpu)")

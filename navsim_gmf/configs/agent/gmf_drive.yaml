@@ -1,5 +1,5 @@
 # GMF-Drive: 14-D pillars + full GM-Fusion + truncated-diffusion planner (paper Table 1, last row).
-# GENERATED from navsim_gmf.config.GMFDriveConfig by `python -m navsim_gmf.ablations`: edit the
+# GENERATED from navsim_gmf.config.GMFDriveConfig by `python -m navsim_gmf.tools.ablations`: edit the
 # dataclass defaults, not this file. Override any field from the command line, e.g.
 #   agent.config.backbone.fusion.variant=sa  agent.config.features.pillars.kind=8d
 #   agent.config.anchors_path=/abs/anchors.npy  agent.config.optimizer.lr=2e-4

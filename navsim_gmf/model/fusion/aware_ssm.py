@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from navsim_gmf.ops.scan import diagonal_scan, diagonal_scan_ref
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.common.validation import reject_non_finite
 
 PATTERN_RASTER = 0
 PATTERN_ZIGZAG = 1

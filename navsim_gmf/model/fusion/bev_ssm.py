@@ -35,7 +35,7 @@ from navsim_gmf.model.fusion.scan_orders import (
     sequences_to_grid,
     zigzag_order,
 )
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.common.validation import reject_non_finite
 
 PATH_IDENTITY = "identity"
 PATH_RASTER = "raster"

@@ -14,7 +14,7 @@ from typing import Tuple
 import torch
 from torch import Tensor, nn
 
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.common.validation import reject_non_finite
 
 GATE_FORMS = ("centred", "residual", "plain")
 # The centred gate 2 * sigmoid(z) equals 1 at z = 0: identity at initialisation.

@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.common.validation import reject_non_finite
 
 GATE_MODES = ("residual", "convex")
 # Sine positional encoding: DETR's base wavelength, and the coordinate range [0, 2 pi] per axis.

@@ -33,7 +33,7 @@ from navsim_gmf.model.fusion.scan_orders import (
     inverse_order,
     sequences_to_grid,
 )
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.common.validation import reject_non_finite
 
 
 def _plain_ssm_config() -> AwareSSMConfig:

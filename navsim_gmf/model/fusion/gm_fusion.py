@@ -32,7 +32,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from navsim_gmf.model.fusion.base import FusionStage
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.common.validation import reject_non_finite
 
 # Width axis of a (B, C, H, W) map: the c_effimamba canvas is laid out along it.
 WIDTH_DIM = 3

@@ -24,7 +24,7 @@ from torch import Tensor, nn
 from navsim_gmf.model.fusion.cross_attention import layer_norm_float32
 from navsim_gmf.ops.deformable import GRID_SCALE, GRID_SHIFT, flatten_levels, ms_deform_attn
 from navsim_gmf.geometry import NAVSIM_EXTENT_M, NAVSIM_GEOMETRY, fill_unset
-from navsim_gmf.validation import reject_non_finite, set_fields
+from navsim_gmf.common.validation import reject_non_finite, set_fields
 
 REFERENCE_PRIORS = ("bearing", "learned")
 VALUE_PROJECTIONS = ("auto", "before", "after")

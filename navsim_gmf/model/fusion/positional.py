@@ -31,7 +31,7 @@ import torch
 from torch import nn
 
 from navsim_gmf.geometry import NAVSIM_EXTENT_M, NAVSIM_GEOMETRY, fill_unset
-from navsim_gmf.validation import reject_non_finite, set_fields
+from navsim_gmf.common.validation import reject_non_finite, set_fields
 
 # Each frequency group holds (distance sin, angle sin, distance cos, angle cos).
 CHANNELS_PER_FREQUENCY = 4

@@ -37,7 +37,7 @@ from navsim_gmf.model.fusion.gm_fusion import (
 )
 from navsim_gmf.model.fusion.hca import HCAConfig, HierarchicalDeformableCrossAttention
 from navsim_gmf.model.fusion.self_attention import SelfAttentionFusion, SelfAttentionFusionConfig
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.common.validation import reject_non_finite
 
 FUSION_VARIANTS: Tuple[str, ...] = (
     "sa",

@@ -21,7 +21,7 @@ from torch import Tensor, nn
 
 from navsim_gmf.model.fusion.cross_attention import layer_norm_float32, multi_head_attention
 from navsim_gmf.geometry import NAVSIM_GEOMETRY, RESNET_OUTPUT_STRIDE, fill_unset
-from navsim_gmf.validation import reject_non_finite, require_at_least, set_fields
+from navsim_gmf.common.validation import reject_non_finite, require_at_least, set_fields
 
 MLP_ACTIVATIONS = ("relu", "gelu")
 # TransFuser's stitched camera input (H, W), whose stride-32 grid is its 8 x 32 camera tokens.

@@ -17,8 +17,8 @@ from typing import Optional, Union
 
 import numpy as np
 
-from navsim_gmf.atomic import atomic_path
-from navsim_gmf.safe_pickle import UnsafePickleError, safe_load
+from navsim_gmf.common.atomic import atomic_path
+from navsim_gmf.common.safe_pickle import UnsafePickleError, safe_load
 
 # Waypoints per trajectory and their spacing: NAVSIM's default 4 s horizon at 2 Hz.
 DEFAULT_NUM_POSES = 8

@@ -45,7 +45,7 @@ from navsim_gmf.model.heads import (
     float32_or_wider,
 )
 from navsim_gmf.model.planner.diffusion import DiffusionConfig, TruncatedDiffusion
-from navsim_gmf.validation import (
+from navsim_gmf.common.validation import (
     config_error,
     reject_non_finite,
     require_at_least,

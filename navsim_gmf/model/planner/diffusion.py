@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from diffusers import DDIMScheduler
 
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.common.validation import reject_non_finite
 
 # The planner predicts the clean trajectory (diffusers' "sample"), as DiffusionDrive.
 SUPPORTED_PREDICTION_TYPES = ("sample",)

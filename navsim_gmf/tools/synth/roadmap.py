@@ -20,7 +20,7 @@ import numpy as np
 from shapely.geometry import LineString, Polygon
 from shapely.ops import unary_union
 
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.common.validation import reject_non_finite
 
 LANES_PER_DIRECTION = 2  # the connector rules (left from lane 0, right from the outer lane) assume 2
 INNER_LANE = 0

@@ -12,7 +12,7 @@ import json
 from pathlib import Path
 from typing import List, Optional, Sequence
 
-from navsim_gmf.errors import UserInputError
+from navsim_gmf.common.errors import UserInputError
 
 # Written last into navsim_logs/<split>: the reader refuses a split without it, or whose files differ.
 MANIFEST_NAME = "manifest.json"

@@ -20,7 +20,7 @@ from typing import Callable, Optional, Tuple
 
 import numpy as np
 
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.common.validation import reject_non_finite
 
 PCD_FIELDS = ("x", "y", "z", "intensity", "ring", "lidar_info")
 PCD_VERSION = "0.7"

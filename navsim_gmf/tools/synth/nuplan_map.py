@@ -19,9 +19,9 @@ import numpy as np
 from shapely import affinity
 from shapely.geometry import LineString
 
-from navsim_gmf.atomic import atomic_directory
-from navsim_gmf.synth.roadmap import MAP_LOCATION_EPSG, MAP_LOCATION_ORIGINS, STOP_SIGN_TYPE, RoadMap
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.common.atomic import atomic_directory
+from navsim_gmf.tools.synth.roadmap import MAP_LOCATION_EPSG, MAP_LOCATION_ORIGINS, STOP_SIGN_TYPE, RoadMap
+from navsim_gmf.common.validation import reject_non_finite
 
 NUPLAN_MAP_VERSION = "nuplan-maps-v1.0"  # NAVSIM hard-codes this version string
 MAP_FILE_VERSION = "synth-1.0"  # folder between the location and map.gpkg

@@ -16,7 +16,7 @@ import tempfile
 from pathlib import Path
 from typing import Iterator, Union
 
-from navsim_gmf.errors import UserInputError
+from navsim_gmf.common.errors import UserInputError
 
 PathLike = Union[str, os.PathLike]
 TEMP_PREFIX = ".partial-"

@@ -1,4 +1,4 @@
-"""Pictures shared by the CLI, the demo report and the Lightning visualisation callback.
+"""Pictures shared by the training callback, the demo report and ``navsim-gmf visualize``.
 
 BEV conventions (docs/contributing.md): array rows = x (forward, row 0 behind), columns = y (column
 0 at the right). Plots show the ego's forward direction UP and its left to the LEFT, so an array is
@@ -287,7 +287,7 @@ FIGURE_WIDTH_INCHES = 13.0
 MAX_LISTED_MODES = 5
 
 
-def _to_numpy(value: Any) -> Optional[np.ndarray]:
+def to_numpy(value: Any) -> Optional[np.ndarray]:
     if value is None:
         return None
     if hasattr(value, "detach"):
@@ -306,7 +306,7 @@ def bev_semantic_rgb(semantic: np.ndarray) -> np.ndarray:
 
 def camera_image_hwc(camera_feature: np.ndarray) -> np.ndarray:
     """(3, H, W) float [0, 1] camera feature (or (H, W, 3) uint8/float) -> (H, W, 3) float [0, 1]."""
-    image = _to_numpy(camera_feature)
+    image = to_numpy(camera_feature)
     if image.ndim != 3:
         raise ValueError(f"camera image must be 3-D, got {image.shape}")
     if image.shape[0] == 3 and image.shape[2] != 3:
@@ -338,8 +338,8 @@ def save_sample_figure(
     Every argument but ``path`` and ``camera_feature`` may be None (that layer is left out).
     Trajectories are (P, >=2) ego-frame metres; ``modes`` (K, P, >=2) with ``mode_scores`` (K,) logits.
     """
-    predicted, ground_truth = _to_numpy(predicted), _to_numpy(ground_truth)
-    modes, mode_scores, anchors = _to_numpy(modes), _to_numpy(mode_scores), _to_numpy(anchors)
+    predicted, ground_truth = to_numpy(predicted), to_numpy(ground_truth)
+    modes, mode_scores, anchors = to_numpy(modes), to_numpy(mode_scores), to_numpy(anchors)
     image = camera_image_hwc(camera_feature)
     fig = plt.figure(figsize=(FIGURE_WIDTH_INCHES, FIGURE_HEIGHT_INCHES))
     grid = fig.add_gridspec(2, 3, height_ratios=(1.0, 2.2))
@@ -360,7 +360,7 @@ def save_sample_figure(
 
     ax_lidar = fig.add_subplot(grid[1, 0])
     if lidar_feature is not None:
-        lidar = _to_numpy(lidar_feature)
+        lidar = to_numpy(lidar_feature)
         channel = lidar[min(SUMMARY_PILLAR_CHANNEL, lidar.shape[0] - 1)]
         show_bev(ax_lidar, np.ma.masked_where(channel == 0, channel), lidar_range, lidar_range, cmap="viridis")
     ax_lidar.set_title("LiDAR pillars (max z)", fontsize=9)
@@ -370,7 +370,7 @@ def save_sample_figure(
 
     ax_bev = fig.add_subplot(grid[1, 1])
     if bev_semantic is not None:
-        show_bev(ax_bev, bev_semantic_rgb(_to_numpy(bev_semantic)), BEV_TARGET_X_RANGE, LIDAR_RANGE)
+        show_bev(ax_bev, bev_semantic_rgb(to_numpy(bev_semantic)), BEV_TARGET_X_RANGE, LIDAR_RANGE)
     ax_bev.set_title("BEV semantic map, anchors, modes, plan, GT", fontsize=9)
     plot_trajectories(ax_bev, predicted, ground_truth, modes, mode_scores, anchors)
     ax_bev.set_xlim(LIDAR_RANGE[1], LIDAR_RANGE[0])
@@ -435,119 +435,3 @@ def _running_mean(values: np.ndarray, window: int = RUNNING_MEAN_WINDOW) -> np.n
     cumulative = np.cumsum(np.concatenate([[0.0], values]))
     counts = np.minimum(np.arange(1, values.size + 1), window)
     return (cumulative[1:] - cumulative[np.arange(1, values.size + 1) - counts]) / counts
-
-
-# --------------------------------------------------------------------------------------------------
-# One sample of a NAVSIM-format split, with or without a trained agent
-# --------------------------------------------------------------------------------------------------
-PILLARS_SUFFIX = "_pillars"
-CONFIG_SUFFIX = ".config.json"
-EXIT_OK = 0
-
-
-def predictions_for_sample(agent: Any, features: Dict[str, Any]) -> Dict[str, np.ndarray]:
-    """Run ``agent.forward`` on one unbatched feature dict: chosen trajectory, last-layer modes, logits, anchors."""
-    import torch
-
-    was_training = agent.training
-    agent.eval()
-    try:
-        with torch.no_grad():
-            batch = {key: torch.as_tensor(value).unsqueeze(0) for key, value in features.items()}
-            output = agent.forward(batch)
-    finally:
-        agent.train(was_training)
-    result = {"trajectory": _to_numpy(output["trajectory"][0])}
-    if "mode_trajectories" in output:
-        result["modes"] = _to_numpy(output["mode_trajectories"][0, -1])
-        result["mode_scores"] = _to_numpy(output["mode_logits"][0, -1])
-        result["anchors"] = _to_numpy(output["mode_anchors"][0])
-    return result
-
-
-def visualize_scene(scene: Any, agent: Any, out: Path, with_predictions: bool = True) -> List[Path]:
-    """Summary figure (``out``) and pillar channels (``<out stem>_pillars.png``) of one Scene.
-
-    :param scene: a NAVSIM ``Scene`` or look-alike (synth reader) with a map API.
-    :param agent: a ``GMFDriveAgent``; its builders make the features and targets, and with
-        ``with_predictions`` its network draws the modes and the plan (anchors are drawn whenever
-        the agent has real ones).
-    """
-    features: Dict[str, Any] = {}
-    for builder in agent.get_feature_builders():
-        features.update(builder.compute_features(scene.get_agent_input()))
-    targets: Dict[str, Any] = {}
-    for builder in agent.get_target_builders():
-        targets.update(builder.compute_targets(scene))
-    config = agent.config
-    predicted: Dict[str, Optional[np.ndarray]] = {}
-    if with_predictions:
-        predicted = predictions_for_sample(agent, features)
-    anchors = predicted.get("anchors")
-    if anchors is None and getattr(agent, "anchors_source", "placeholder") != "placeholder":
-        anchors = _to_numpy(agent.model.planner.anchors)
-    current = scene.frames[int(scene.scene_metadata.num_history_frames) - 1]
-    cameras = {name: PinholeCamera.from_navsim(getattr(current.cameras, name)) for name in config.features.cameras}
-    cameras = dict(zip(("cam_l0", "cam_f0", "cam_r0"), cameras.values()))
-    out = Path(out)
-    token = getattr(scene.scene_metadata, "initial_token", "")
-    paths = [save_sample_figure(
-        out, features["camera_feature"], features.get("lidar_feature"), targets.get("bev_semantic_map"),
-        predicted.get("trajectory"), targets.get("trajectory"), predicted.get("modes"), predicted.get("mode_scores"),
-        anchors, cameras, config.features.camera, title=f"scene {token}")]
-    if "lidar_feature" in features:
-        paths.append(save_pillar_channels(_to_numpy(features["lidar_feature"]), config.features.pillars.channel_names,
-                                          out.with_name(out.stem + PILLARS_SUFFIX + out.suffix),
-                                          title=f"pillar channels, scene {token}"))
-    return paths
-
-
-def _agent_overrides(config_path: Optional[Path], checkpoint: Optional[Path]) -> Dict[str, Any]:
-    import json
-
-    from navsim_gmf.presets import preset
-
-    if config_path is None and checkpoint is not None:
-        sibling = checkpoint.with_name(checkpoint.stem + CONFIG_SUFFIX)
-        config_path = sibling if sibling.is_file() else None
-    overrides = json.loads(Path(config_path).read_text()) if config_path is not None else preset("small_cpu")
-    anchors_path = overrides.get("anchors_path")
-    if anchors_path is None or not Path(anchors_path).is_file():
-        # A checkpoint carries its anchors; the built-in set only fills the buffer until it loads.
-        overrides.pop("anchors_path", None)
-        overrides["use_builtin_anchors"] = checkpoint is not None or bool(overrides.get("use_builtin_anchors"))
-    return overrides
-
-
-def visualize_main(argv: Optional[Sequence[str]] = None) -> int:
-    """``navsim-gmf visualize --data DIR --split S --token T [--checkpoint CKPT] [--config JSON] [--out FILE]``."""
-    import argparse
-
-    parser = argparse.ArgumentParser(prog="navsim-gmf visualize", description=__doc__.splitlines()[0])
-    parser.add_argument("--data", type=Path, required=True, help="root holding navsim_logs/<split>, sensor_blobs/<split>")
-    parser.add_argument("--split", required=True)
-    parser.add_argument("--token", required=True, help="token of the scene's current frame")
-    parser.add_argument("--checkpoint", type=Path, default=None, help="agent state dict (.pt/.ckpt/.safetensors)")
-    parser.add_argument("--config", type=Path, default=None,
-                        help="JSON GMFDriveConfig overrides (default: <checkpoint stem>.config.json, else small_cpu)")
-    parser.add_argument("--maps-root", type=Path, default=None, help="NUPLAN_MAPS_ROOT (default: <data>/maps)")
-    parser.add_argument("--out", type=Path, default=None, help="PNG path (default: visualize_<token>.png)")
-    args = parser.parse_args(argv)
-
-    from navsim_gmf.agent import GMFDriveAgent
-    from navsim_gmf.checkpoint import load_checkpoint
-    from navsim_gmf.synth.reader import SynthSceneLoader
-
-    # Every frame with a full window can be the current one: index windows at stride 1.
-    loader = SynthSceneLoader(args.data, args.split, maps_root=args.maps_root, frame_interval=1)
-    if args.token not in loader.scene_frames:
-        parser.error(f"token {args.token} is not the current frame of any scene of {args.split} "
-                     f"({len(loader)} scenes, e.g. {loader.tokens[:3]})")
-    agent = GMFDriveAgent(_agent_overrides(args.config, args.checkpoint))
-    if args.checkpoint is not None:
-        load_checkpoint(agent, args.checkpoint, allow_unsafe_pickle=agent.config.allow_unsafe_pickle)
-    out = args.out or Path(f"visualize_{args.token}.png")
-    paths = visualize_scene(loader.get_scene_from_token(args.token), agent, out, with_predictions=args.checkpoint is not None)
-    for path in paths:
-        print(f"wrote {path}")
-    return EXIT_OK

@@ -17,10 +17,10 @@ from typing import List, Optional, Tuple
 
 import numpy as np
 
-from navsim_gmf.synth.roadmap import (
+from navsim_gmf.tools.synth.roadmap import (
     TURN_LEFT, TURN_RIGHT, TURN_STRAIGHT, MapConfig, RoadMap, build_road_map, offset_polyline,
 )
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.common.validation import reject_non_finite
 
 NAVSIM_FRAME_INTERVAL_S = 0.5  # NAVSIM logs are at 2 Hz
 PATH_RESAMPLE_M = 0.5  # route path resolution for interpolation and corridor projection

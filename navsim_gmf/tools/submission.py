@@ -19,8 +19,8 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from navsim_gmf.errors import UserInputError
-from navsim_gmf.safe_pickle import UnsafePickleError, safe_load
+from navsim_gmf.common.errors import UserInputError
+from navsim_gmf.common.safe_pickle import UnsafePickleError, safe_load
 
 # Keys written by NAVSIM's run_create_submission_pickle.py (v1.1 and v2.x alike).
 METADATA_KEYS: Tuple[str, ...] = ("team_name", "authors", "email", "institution", "country / region")

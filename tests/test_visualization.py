@@ -1,4 +1,4 @@
-"""Pictures of navsim_gmf.viz: sizes, edge cases, and the ego -> stitched-camera projection."""
+"""Pictures of navsim_gmf.visualization (and navsim-gmf visualize): sizes, edge cases, and the ego -> stitched-camera projection."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ import pytest
 matplotlib = pytest.importorskip("matplotlib")
 from matplotlib import image as mpimg  # noqa: E402
 
-from navsim_gmf import viz  # noqa: E402
+from navsim_gmf import visualization as viz  # noqa: E402
+from navsim_gmf.tools import visualize  # noqa: E402
 from navsim_gmf.features.camera import CameraConfig, stitch_front_cameras  # noqa: E402
 
 # Hand-made rig: 100 x 200 raw images, focal 100 px, principal point at the centre, cameras 1.5 m up.
@@ -159,7 +160,7 @@ def test_loss_curves(tmp_path):
 @pytest.fixture(scope="module")
 def tiny_split(tmp_path_factory):
     pytest.importorskip("pyogrio")
-    from navsim_gmf.synth import generate_split
+    from navsim_gmf.tools.synth import generate_split
 
     root = tmp_path_factory.mktemp("viz_split")
     generate_split(root, "tiny", num_logs=1, frames_per_log=14, seed=3, image_size=(72, 128))
@@ -170,12 +171,12 @@ def test_visualize_main_with_and_without_checkpoint(tiny_split, tmp_path):
     import torch
 
     from navsim_gmf.agent import GMFDriveAgent
-    from navsim_gmf.presets import preset
-    from navsim_gmf.synth.reader import SynthSceneLoader
+    from navsim_gmf.tools.presets import preset
+    from navsim_gmf.tools.synth.reader import SynthSceneLoader
 
     token = SynthSceneLoader(tiny_split, "tiny").tokens[0]
     out = tmp_path / "plain.png"
-    assert viz.visualize_main(["--data", str(tiny_split), "--split", "tiny", "--token", token, "--out", str(out)]) == 0
+    assert visualize.visualize_main(["--data", str(tiny_split), "--split", "tiny", "--token", token, "--out", str(out)]) == 0
     assert out.is_file() and (tmp_path / "plain_pillars.png").is_file()
 
     overrides = preset("small_cpu")
@@ -183,8 +184,8 @@ def test_visualize_main_with_and_without_checkpoint(tiny_split, tmp_path):
     checkpoint = tmp_path / "agent.pt"
     torch.save(GMFDriveAgent(overrides).state_dict(), checkpoint)
     out = tmp_path / "pred.png"
-    assert viz.visualize_main(["--data", str(tiny_split), "--split", "tiny", "--token", token,
+    assert visualize.visualize_main(["--data", str(tiny_split), "--split", "tiny", "--token", token,
                                "--checkpoint", str(checkpoint), "--out", str(out)]) == 0
     assert _png_size(out) == _png_size(tmp_path / "plain.png")
     with pytest.raises(SystemExit):
-        viz.visualize_main(["--data", str(tiny_split), "--split", "tiny", "--token", "nope"])
+        visualize.visualize_main(["--data", str(tiny_split), "--split", "tiny", "--token", "nope"])

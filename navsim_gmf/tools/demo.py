@@ -1,7 +1,7 @@
 """``navsim-gmf demo``: synthetic split -> train GMF-Drive and its SA variant on CPU -> held-out report.
 
 Pipeline (docs/demo.md): generate a training and a held-out split of the procedural world
-(``navsim_gmf.synth``, different seeds, same map), build the agent's features and targets once (kept
+(``navsim_gmf.tools.synth``, different seeds, same map), build the agent's features and targets once (kept
 as tensors in ``<out>/cache``), compute k-means anchors on the training trajectories, train the
 ``small_cpu`` GMF-Drive and the same network with TransFuser's self-attention fusion (``sa``) for the
 same number of steps on the same batches (two processes, one core each), then evaluate both and a constant-velocity
@@ -26,9 +26,9 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from navsim_gmf.atomic import atomic_directory, prepare_output_folder
+from navsim_gmf.common.atomic import atomic_directory, prepare_output_folder
 from navsim_gmf.tools.threads import set_threads
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.common.validation import reject_non_finite
 
 EXIT_OK = 0
 VARIANT_GMF, VARIANT_SA = "gmf", "sa"
@@ -138,7 +138,7 @@ QUICK_OVERRIDES: Dict[str, Any] = {
 
 def agent_overrides(config: DemoConfig, variant: str, anchors_path: Optional[str]) -> Dict[str, Any]:
     """The GMFDriveConfig overrides of one demo model: the small_cpu preset + fusion variant."""
-    from navsim_gmf.presets import preset
+    from navsim_gmf.tools.presets import preset
 
     overrides = preset("small_cpu")
     overrides["backbone"].setdefault("fusion", {})["variant"] = variant
@@ -203,14 +203,14 @@ def drivable_area_in_current_frame(scene: Any) -> Any:
 
 
 def _layer(name: str) -> Any:
-    from navsim_gmf.synth.reader import SemanticMapLayer
+    from navsim_gmf.tools.synth.reader import SemanticMapLayer
 
     return SemanticMapLayer[name]
 
 
 def camera_calibrations(scene: Any) -> Dict[str, Any]:
     """PinholeCamera of cam_l0 / cam_f0 / cam_r0 at the current frame (for the projection pictures)."""
-    from navsim_gmf.viz import PinholeCamera
+    from navsim_gmf.visualization import PinholeCamera
 
     cameras = scene.frames[int(scene.scene_metadata.num_history_frames) - 1].cameras
     return {name: PinholeCamera.from_navsim(getattr(cameras, name)) for name in ("cam_l0", "cam_f0", "cam_r0")}
@@ -222,7 +222,7 @@ def build_samples(data_root: Path, split: str, stride: int, agent_config: Any, w
     from tqdm import tqdm
 
     from navsim_gmf.features.builders import GMFFeatureBuilder, GMFTargetBuilder
-    from navsim_gmf.synth.reader import SynthSceneLoader
+    from navsim_gmf.tools.synth.reader import SynthSceneLoader
 
     loader = SynthSceneLoader(data_root, split, frame_interval=stride)
     feature_builder = GMFFeatureBuilder(agent_config.features)
@@ -254,7 +254,7 @@ def build_samples(data_root: Path, split: str, stride: int, agent_config: Any, w
 
 
 def _generate(jobs: List[Tuple[str, int, int, Tuple[int, int], int, bool]], data: str) -> None:
-    from navsim_gmf.synth import generate_split
+    from navsim_gmf.tools.synth import generate_split
 
     for split, num_logs, frames, image_size, seed, write_maps in jobs:
         generate_split(data, split, num_logs, frames, seed, tuple(image_size), write_maps=write_maps)
@@ -515,7 +515,7 @@ def _run_demo(config: DemoConfig, out: Path, report: Path, final_report: Path) -
     from navsim_gmf.agent import GMFDriveAgent
     from navsim_gmf.config import resolve_config
     from navsim_gmf.model.planner.anchors import compute_anchors, save_anchors
-    from navsim_gmf import viz
+    from navsim_gmf import visualization as viz
 
     wall_start = time.perf_counter()
     timings: Dict[str, float] = {}
@@ -628,7 +628,7 @@ def _run_demo(config: DemoConfig, out: Path, report: Path, final_report: Path) -
 
 def _pictures(config: DemoConfig, heldout: Dict[str, Any], predictions: Dict[str, Dict[str, np.ndarray]],
               agent_config: Any, report: Path) -> List[Path]:
-    from navsim_gmf import viz
+    from navsim_gmf import visualization as viz
 
     count = min(config.num_pictures, len(heldout["tokens"]))
     picks = np.linspace(0, len(heldout["tokens"]) - 1, count).round().astype(int) if count else []

@@ -22,11 +22,11 @@ from typing import Any, Dict, Iterable, List, Optional
 
 import numpy as np
 
-from navsim_gmf.safe_pickle import safe_load
-from navsim_gmf.synth.manifest import check_split
+from navsim_gmf.common.safe_pickle import safe_load
+from navsim_gmf.tools.synth.manifest import check_split
 
-from navsim_gmf.synth.cameras import CAMERA_NAMES, decode_jpeg
-from navsim_gmf.synth.lidar import decode_pcd
+from navsim_gmf.tools.synth.cameras import CAMERA_NAMES, decode_jpeg
+from navsim_gmf.tools.synth.lidar import decode_pcd
 
 NAVSIM_INTERVAL_LENGTH = 0.5
 DEFAULT_NUM_HISTORY_FRAMES = 4
@@ -116,7 +116,7 @@ class SynthMapAPI:
         self.map_name = map_name
         self._path = Path(gpkg_path)
         if not self._path.is_file():
-            raise FileNotFoundError(f"map {self._path} not found (write it with navsim_gmf.synth.nuplan_map)")
+            raise FileNotFoundError(f"map {self._path} not found (write it with navsim_gmf.tools.synth.nuplan_map)")
         self._frames = {}
         self._trees = {}
         for name, (table, _) in LAYER_TABLES.items():

@@ -16,7 +16,7 @@ from typing import Dict, List, Tuple
 import cv2
 import numpy as np
 
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.common.validation import reject_non_finite
 
 # NAVSIM's camera keys in the logs (lower-cased they become the `Cameras` attributes)
 CAMERA_NAMES = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")

@@ -2,7 +2,7 @@
 
 `generate_split(out_root, ...)` writes `navsim_logs/<split>`, `sensor_blobs/<split>` and `maps/`
 (use it as NUPLAN_MAPS_ROOT); `synth_main(argv)` is the `navsim-gmf synth` console entry;
-`navsim_gmf.synth.reader.SynthSceneLoader` reads a split back without NAVSIM.
+`navsim_gmf.tools.synth.reader.SynthSceneLoader` reads a split back without NAVSIM.
 """
 
 from __future__ import annotations
@@ -15,14 +15,14 @@ from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from navsim_gmf.atomic import atomic_write_text, prepare_output_folder
-from navsim_gmf.synth.cameras import CameraConfig
-from navsim_gmf.synth.lidar import LidarConfig
-from navsim_gmf.synth.manifest import MANIFEST_NAME, IncompleteSplitError, check_split, split_manifest
-from navsim_gmf.synth.nuplan_map import GpkgConfig, write_nuplan_maps
-from navsim_gmf.synth.roadmap import build_road_map
-from navsim_gmf.synth.world import WorldConfig, simulate_log
-from navsim_gmf.synth.writer import WriterConfig, write_log
+from navsim_gmf.common.atomic import atomic_write_text, prepare_output_folder
+from navsim_gmf.tools.synth.cameras import CameraConfig
+from navsim_gmf.tools.synth.lidar import LidarConfig
+from navsim_gmf.tools.synth.manifest import MANIFEST_NAME, IncompleteSplitError, check_split, split_manifest
+from navsim_gmf.tools.synth.nuplan_map import GpkgConfig, write_nuplan_maps
+from navsim_gmf.tools.synth.roadmap import build_road_map
+from navsim_gmf.tools.synth.world import WorldConfig, simulate_log
+from navsim_gmf.tools.synth.writer import WriterConfig, write_log
 
 MAPS_FOLDER = "maps"
 LOGS_FOLDER, BLOBS_FOLDER = "navsim_logs", "sensor_blobs"

@@ -16,7 +16,7 @@ import io
 import pickle
 from typing import IO, Any, Mapping, Optional
 
-from navsim_gmf.errors import UserInputError
+from navsim_gmf.common.errors import UserInputError
 
 # Globals that rebuild numpy arrays (numpy 1.x and 2.x spell the module differently) and builtins.
 _NUMPY_GLOBALS = {

@@ -1,6 +1,6 @@
 """``navsim-gmf smoke``: NAVSIM's own, unmodified scripts end to end on a synthetic split.
 
-Generates a small synthetic split (``navsim_gmf.synth``), then runs, as subprocesses of the Python
+Generates a small synthetic split (``navsim_gmf.tools.synth``), then runs, as subprocesses of the Python
 that has NAVSIM installed:
 
 1. ``run_dataset_caching.py agent=gmf_drive``          (our feature/target builders through NAVSIM's Dataset)
@@ -30,8 +30,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
-from navsim_gmf.presets import preset
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.tools.presets import preset
+from navsim_gmf.common.validation import reject_non_finite
 
 EXIT_OK, EXIT_FAILED = 0, 1
 
@@ -213,7 +213,7 @@ def smoke_environment(paths: SmokePaths, package: Path) -> Dict[str, str]:
 
 
 def log_names(config: SmokeConfig) -> List[str]:
-    from navsim_gmf.synth import LOG_NAME_FORMAT
+    from navsim_gmf.tools.synth import LOG_NAME_FORMAT
 
     return [LOG_NAME_FORMAT.format(split=SPLIT, index=index) for index in range(config.num_logs)]
 
@@ -349,7 +349,7 @@ def run_smoke(config: SmokeConfig) -> Dict[str, object]:
     version = navsim_version(package)
     print(f"[smoke] NAVSIM {version} at {package}; output under {paths.out}", flush=True)
     if not (config.reuse_split and (paths.data / "navsim_logs" / SPLIT).is_dir()):
-        from navsim_gmf.synth import generate_split
+        from navsim_gmf.tools.synth import generate_split
 
         start = time.monotonic()
         generate_split(paths.data, split=SPLIT, num_logs=config.num_logs, frames_per_log=config.frames_per_log,
@@ -379,7 +379,7 @@ def run_smoke(config: SmokeConfig) -> Dict[str, object]:
     # The split's scenes are exactly the tokens NAVSIM scored for the logged trajectories.
     token_file = paths.out / "tokens.txt"
     token_file.write_text("\n".join(results["human_agent"]["tokens"]) + "\n")
-    validate = Step("validate_submission", [config.python, "-m", "navsim_gmf.cli", "validate-submission",
+    validate = Step("validate_submission", [config.python, "-m", "navsim_gmf.tools.cli", "validate-submission",
                                             str(submission), "--tokens", str(token_file)])
     submission_ok, problems = validate_submission_file(validate, env, paths, config.step_timeout_s, version)
     table = format_table(results)
@@ -415,7 +415,7 @@ def smoke_main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED)
     parser.add_argument("--height", type=int, default=DEFAULT_IMAGE_SIZE[0], help="camera image height")
     parser.add_argument("--width", type=int, default=DEFAULT_IMAGE_SIZE[1], help="camera image width")
-    parser.add_argument("--preset", default=DEFAULT_PRESET, help="agent size preset (navsim_gmf.presets)")
+    parser.add_argument("--preset", default=DEFAULT_PRESET, help="agent size preset (navsim_gmf.tools.presets)")
     parser.add_argument("--batch-size", type=int, default=DEFAULT_BATCH_SIZE)
     parser.add_argument("--train-batches", type=int, default=DEFAULT_TRAIN_BATCHES, help="training steps of the epoch")
     parser.add_argument("--val-batches", type=int, default=DEFAULT_VAL_BATCHES)

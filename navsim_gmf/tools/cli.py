@@ -15,14 +15,14 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 # subcommand -> (module, function taking argv and returning an exit code, one-line help)
 SUBCOMMANDS: Dict[str, Tuple[str, str, str]] = {
-    "demo": ("navsim_gmf.demo", "demo_main", "synthetic split -> train GMF-Drive and the SA baseline -> report"),
-    "synth": ("navsim_gmf.synth", "synth_main", "write a synthetic NAVSIM-format split with nuPlan maps"),
-    "anchors": ("navsim_gmf.cli", "anchors_main", "k-means trajectory anchors from a NAVSIM cache"),
-    "visualize": ("navsim_gmf.viz", "visualize_main", "draw pillars, BEV, anchors and predictions for a sample"),
-    "validate-submission": ("navsim_gmf.cli", "validate_submission_main", "check a leaderboard submission.pkl"),
-    "import-checkpoint": ("navsim_gmf.cli", "import_checkpoint_main",
+    "demo": ("navsim_gmf.tools.demo", "demo_main", "synthetic split -> train GMF-Drive and the SA baseline -> report"),
+    "synth": ("navsim_gmf.tools.synth", "synth_main", "write a synthetic NAVSIM-format split with nuPlan maps"),
+    "anchors": ("navsim_gmf.tools.cli", "anchors_main", "k-means trajectory anchors from a NAVSIM cache"),
+    "visualize": ("navsim_gmf.tools.visualize", "visualize_main", "draw pillars, BEV, anchors and predictions for a sample"),
+    "validate-submission": ("navsim_gmf.tools.cli", "validate_submission_main", "check a leaderboard submission.pkl"),
+    "import-checkpoint": ("navsim_gmf.tools.cli", "import_checkpoint_main",
                           "convert DiffusionDrive / NAVSIM TransFuser weights to a GMF-Drive .safetensors"),
-    "smoke": ("navsim_gmf.smoke", "smoke_main", "run NAVSIM's own scripts end to end on a synthetic split"),
+    "smoke": ("navsim_gmf.tools.smoke", "smoke_main", "run NAVSIM's own scripts end to end on a synthetic split"),
     "memorise": ("navsim_gmf.tools.memorise", "memorise_main", "does a config memorise a few fixed samples? (planner guard)"),
 }
 
@@ -74,7 +74,7 @@ def anchors_main(argv: Optional[Sequence[str]] = None) -> int:
 
 def validate_submission_main(argv: Optional[Sequence[str]] = None) -> int:
     """``navsim-gmf validate-submission submission.pkl [--tokens FILE | --split navtest --data-path DIR]``."""
-    from navsim_gmf.submission import (
+    from navsim_gmf.tools.submission import (
         DEFAULT_NUM_POSES,
         SubmissionError,
         load_submission,
@@ -163,7 +163,7 @@ def package_version() -> str:
 def _is_input_error(error: BaseException) -> bool:
     # Our domain errors share UserInputError; ValueError / OSError / KeyError are what the readers
     # and configs raise for a bad file, folder or value. Anything else is a bug: keep its traceback.
-    from navsim_gmf.errors import UserInputError
+    from navsim_gmf.common.errors import UserInputError
 
     return isinstance(error, (UserInputError, ValueError, OSError, KeyError))
 

@@ -24,14 +24,14 @@ from shapely.geometry import box as shapely_box
 from shapely.ops import substring
 from shapely.strtree import STRtree
 
-from navsim_gmf.synth.cameras import (
+from navsim_gmf.tools.synth.cameras import (
     CAMERA_NAMES, CameraConfig, GroundScene, build_camera_rig, class_color, encode_jpeg, render_camera,
 )
-from navsim_gmf.synth.lidar import LidarConfig, encode_pcd, scan
-from navsim_gmf.synth.roadmap import BOUNDARY_TYPE_DASHED, MAP_LOCATION_ORIGINS, RoadMap
-from navsim_gmf.synth.world import LogSimulation
-from navsim_gmf.atomic import atomic_write_bytes
-from navsim_gmf.validation import reject_non_finite
+from navsim_gmf.tools.synth.lidar import LidarConfig, encode_pcd, scan
+from navsim_gmf.tools.synth.roadmap import BOUNDARY_TYPE_DASHED, MAP_LOCATION_ORIGINS, RoadMap
+from navsim_gmf.tools.synth.world import LogSimulation
+from navsim_gmf.common.atomic import atomic_write_bytes
+from navsim_gmf.common.validation import reject_non_finite
 
 FRAME_KEYS = ("token", "timestamp", "log_name", "scene_token", "map_location", "roadblock_ids",
               "traffic_lights", "ego2global_translation", "ego2global_rotation", "ego_dynamic_state",
