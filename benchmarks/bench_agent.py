@@ -1,12 +1,19 @@
-"""Batch-1 CPU eval forward time of the whole agent: GM-Fusion (``gmf``) against the ``sa`` baseline.
+"""GMF-Drive against TransFuser where users wait: the batch-1 CPU forward and the training step.
 
-Both agents are built in this process and timed interleaved (gmf, sa, gmf, sa, ...), so load drift
-on a shared machine hits both alike; the ratio gmf / sa is the number to read (target: <= 1, i.e.
-GM-Fusion no slower than TransFuser-style self-attention fusion). Only the fusion variant differs:
-same pillars (14-D), same backbone, neck, heads and planner, so the ratio isolates fusion cost.
+Both agents are built in this process and timed interleaved (ours, baseline, ours, ...), so load
+drift on a shared machine hits both alike; the ratios are the numbers to read:
 
-    PYTHONPATH=. python benchmarks/bench_agent.py                  # full default config + small preset
-    PYTHONPATH=. python benchmarks/bench_agent.py --configs small --repeats 9
+  forward   eval, no_grad, batch 1: what ``run_pdm_score.py`` runs per token (target <= 1.0)
+  train     forward + compute_loss + backward, batch 2, train mode (target <= 1.2)
+
+Baseline: NAVSIM's own ``TransfuserAgent`` (its default ``TransfuserConfig``) when NAVSIM is
+importable; otherwise our ``gmf_drive_diffusiondrive`` config (DiffusionDrive: TransFuser's
+histogram and GPT fusion under the same planner), labelled as such. Ours: ``gmf_drive`` with every
+default (ResNet-34, 256 x 1024 camera, 256 x 256 14-D pillars), no weight download.
+
+    PYTHONPATH=. python benchmarks/bench_agent.py [--repeats 7] [--threads 1] [--only forward]
+    PYTHONPATH=$NAVSIM_DEVKIT_ROOT:. python benchmarks/bench_agent.py      # against TransfuserAgent
+    PYTHONPATH=. python benchmarks/bench_agent.py --profile                # where our forward's time goes
 """
 
 from __future__ import annotations
@@ -15,98 +22,147 @@ import argparse
 import os
 import statistics
 import time
-from typing import Any, Dict, List
+from typing import Any, Callable, Dict, List, Mapping, Tuple
 
 import torch
 
 from navsim_gmf.agent import GMFDriveAgent
-from navsim_gmf.tools.presets import preset
+from navsim_gmf.features.targets import NUM_BEV_CLASSES
+from navsim_gmf.tools.ablations import ABLATION_ROWS, DIFFUSIONDRIVE_ROW
 
-GMF_VARIANT, BASELINE_VARIANT = "gmf", "sa"
+FORWARD_BATCH, TRAIN_BATCH = 1, 2
 NUM_STATUS = 8
-BATCH = 1
-DEFAULT_REPEATS = 5
+DEFAULT_REPEATS = 7
 DEFAULT_WARMUP = 1
 SEED = 0
 MS_PER_S = 1000.0
+PROFILE_ROWS = 25
 
 
-def agent_config(name: str, variant: str) -> Dict[str, Any]:
-    """``full``: every default (ResNet-34, 256 x 1024 camera, 256 x 256 LiDAR), no weight download;
-    ``small``: the small_cpu preset."""
-    if name == "full":
-        config: Dict[str, Any] = {"backbone": {"pretrained": False}}
-    elif name == "small":
-        config = preset("small_cpu")
-    else:
-        raise ValueError(f"unknown config {name!r}; use full or small")
-    config.setdefault("backbone", {}).setdefault("fusion", {})["variant"] = variant
-    config["use_builtin_anchors"] = True
-    return config
+def ours() -> GMFDriveAgent:
+    return GMFDriveAgent({"backbone": {"pretrained": False}, "use_builtin_anchors": True})
 
 
-def batch_one_features(agent: GMFDriveAgent) -> Dict[str, torch.Tensor]:
+def baseline() -> Tuple[str, Any]:
+    """(label, agent): NAVSIM's TransfuserAgent if NAVSIM imports, else gmf_drive_diffusiondrive."""
+    try:
+        from navsim.agents.transfuser.transfuser_agent import TransfuserAgent
+        from navsim.agents.transfuser.transfuser_config import TransfuserConfig
+    except ImportError:
+        overrides = dict(ABLATION_ROWS[DIFFUSIONDRIVE_ROW])
+        overrides["backbone"] = {**overrides.get("backbone", {}), "pretrained": False}
+        return "gmf_drive_diffusiondrive", GMFDriveAgent({**overrides, "use_builtin_anchors": True})
+    import inspect
+
+    kwargs: Dict[str, Any] = {"config": TransfuserConfig(), "lr": 1e-4}
+    if "trajectory_sampling" in inspect.signature(TransfuserAgent.__init__).parameters:  # NAVSIM v2
+        from nuplan.planning.simulation.trajectory.trajectory_sampling import TrajectorySampling
+
+        kwargs["trajectory_sampling"] = TrajectorySampling(time_horizon=4, interval_length=0.5)
+    return "navsim_transfuser", TransfuserAgent(**kwargs)
+
+
+def lidar_shape(agent: Any) -> Tuple[int, int, int]:
+    if isinstance(agent, GMFDriveAgent):
+        pillars = agent.config.features.pillars
+        return (pillars.num_channels, *pillars.grid_shape)
+    config = agent._config
+    channels = 2 if config.use_ground_plane else 1
+    return channels, config.lidar_resolution_height, config.lidar_resolution_width
+
+
+def batch(agent: Any, size: int) -> Tuple[Dict[str, torch.Tensor], Dict[str, torch.Tensor]]:
+    """Random features and targets of the shapes both agents take (TransFuser's keys and sizes)."""
     generator = torch.Generator().manual_seed(SEED)
-    features = agent.config.features
-    pillars = features.pillars
-    return {
-        "camera_feature": torch.rand(BATCH, *features.camera.output_shape, generator=generator),
-        "lidar_feature": torch.rand(BATCH, pillars.num_channels, *pillars.grid_shape, generator=generator),
-        "status_feature": torch.rand(BATCH, NUM_STATUS, generator=generator),
+    features = {
+        "camera_feature": torch.rand(size, 3, 256, 1024, generator=generator),
+        "lidar_feature": torch.rand(size, *lidar_shape(agent), generator=generator),
+        "status_feature": torch.rand(size, NUM_STATUS, generator=generator),
     }
+    targets = {
+        "trajectory": torch.randn(size, 8, 3, generator=generator),
+        "agent_states": torch.randn(size, 30, 5, generator=generator),
+        "agent_labels": torch.rand(size, 30, generator=generator) > 0.7,
+        "bev_semantic_map": torch.randint(0, NUM_BEV_CLASSES, (size, 128, 256), generator=generator),
+    }
+    return features, targets
 
 
-def time_forward(agent: GMFDriveAgent, features: Dict[str, torch.Tensor]) -> float:
-    start = time.perf_counter()
+def forward_step(agent: Any, features: Mapping[str, torch.Tensor], targets: Mapping[str, torch.Tensor]) -> None:
+    agent.eval()
     with torch.no_grad():
-        agent(features)
+        agent.forward(dict(features))
+
+
+def train_step(agent: Any, features: Mapping[str, torch.Tensor], targets: Mapping[str, torch.Tensor]) -> None:
+    agent.train()
+    predictions = agent.forward(dict(features))
+    loss = agent.compute_loss(dict(features), dict(targets), predictions)
+    loss = loss["loss"] if isinstance(loss, Mapping) else loss
+    loss.backward()
+    for parameter in agent.parameters():
+        parameter.grad = None
+
+
+STEPS: Dict[str, Tuple[Callable[..., None], int]] = {"forward": (forward_step, FORWARD_BATCH), "train": (train_step, TRAIN_BATCH)}
+
+
+def timed(step: Callable[..., None], agent: Any, data: Tuple[Dict[str, torch.Tensor], Dict[str, torch.Tensor]]) -> float:
+    start = time.perf_counter()
+    step(agent, *data)
     return time.perf_counter() - start
 
 
-def bench_config(name: str, repeats: int, warmup: int) -> Dict[str, Any]:
-    agents, inputs = {}, {}
-    for variant in (GMF_VARIANT, BASELINE_VARIANT):
-        torch.manual_seed(SEED)
-        agent = GMFDriveAgent(agent_config(name, variant)).eval()
-        agents[variant], inputs[variant] = agent, batch_one_features(agent)
-    times: Dict[str, List[float]] = {variant: [] for variant in agents}
-    for _ in range(warmup):
-        for variant in agents:
-            time_forward(agents[variant], inputs[variant])
-    for _ in range(repeats):
-        for variant in agents:
-            times[variant].append(time_forward(agents[variant], inputs[variant]))
-    medians = {variant: statistics.median(values) for variant, values in times.items()}
-    minima = {variant: min(values) for variant, values in times.items()}
-    params = {variant: sum(p.numel() for p in agent.parameters()) for variant, agent in agents.items()}
-    return {"config": name, "medians": medians, "minima": minima, "params": params,
-            "ratio": medians[GMF_VARIANT] / medians[BASELINE_VARIANT],
-            "min_ratio": minima[GMF_VARIANT] / minima[BASELINE_VARIANT]}
+def profile_forward(agent: GMFDriveAgent) -> None:
+    """torch.profiler table of one batch-1 eval forward, by module-level op."""
+    from torch.profiler import ProfilerActivity, profile
+
+    features, targets = batch(agent, FORWARD_BATCH)
+    forward_step(agent, features, targets)
+    with profile(activities=[ProfilerActivity.CPU], record_shapes=False) as prof:
+        forward_step(agent, features, targets)
+    print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=PROFILE_ROWS))
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--configs", default="full,small", help="comma-separated: full, small")
-    parser.add_argument("--repeats", type=int, default=DEFAULT_REPEATS, help="timed forwards per variant (median)")
-    parser.add_argument("--warmup", type=int, default=DEFAULT_WARMUP)
+    parser.add_argument("--repeats", type=int, default=DEFAULT_REPEATS, help="timed steps per agent (median)")
+    parser.add_argument("--warmup", type=int, default=DEFAULT_WARMUP, help="untimed steps per agent first")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch's default)")
+    parser.add_argument("--only", choices=sorted(STEPS), help="time one step kind only")
+    parser.add_argument("--profile", action="store_true", help="print where our batch-1 forward spends its time")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    torch.manual_seed(SEED)
+    agents = {"gmf_drive": ours()}
+    if args.profile:
+        profile_forward(agents["gmf_drive"])
+        return
+    label, agents[label] = baseline()
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, batch {BATCH}, eval, no_grad; "
-          f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; median of {args.repeats}")
-    # The minimum is reported next to the median: on a shared machine bursts of load last seconds,
-    # longer than one forward, and the fastest run is the least disturbed one.
-    print(f"{'config':<8}{'gmf ms':>10}{'sa ms':>10}{'gmf/sa':>9}{'gmf min':>10}{'sa min':>10}{'min ratio':>11}"
-          f"{'gmf params':>13}{'sa params':>12}")
-    for name in args.configs.split(","):
-        result = bench_config(name.strip(), args.repeats, args.warmup)
-        medians, params = result["medians"], result["params"]
-        print(f"{result['config']:<8}{medians[GMF_VARIANT] * MS_PER_S:>10.1f}{medians[BASELINE_VARIANT] * MS_PER_S:>10.1f}"
-              f"{result['ratio']:>9.3f}{result['minima'][GMF_VARIANT] * MS_PER_S:>10.1f}"
-              f"{result['minima'][BASELINE_VARIANT] * MS_PER_S:>10.1f}{result['min_ratio']:>11.3f}"
-              f"{params[GMF_VARIANT]:>13,}{params[BASELINE_VARIANT]:>12,}")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, load average {load[0]:.2f}; "
+          f"median (min) of {args.repeats}; baseline {label}")
+    params = {name: sum(p.numel() for p in agent.parameters()) for name, agent in agents.items()}
+    print("parameters: " + ", ".join(f"{name} {count / 1e6:.2f} M" for name, count in params.items()))
+    print(f"{'step':<9}{'batch':>6}{'gmf_drive ms':>15}{label + ' ms':>28}{'ratio':>8}{'min ratio':>11}")
+    for step_name, (step, size) in STEPS.items():
+        if args.only and step_name != args.only:
+            continue
+        data = {name: batch(agent, size) for name, agent in agents.items()}
+        times: Dict[str, List[float]] = {name: [] for name in agents}
+        for _ in range(args.warmup):
+            for name, agent in agents.items():
+                timed(step, agent, data[name])
+        for _ in range(args.repeats):
+            for name, agent in agents.items():
+                times[name].append(timed(step, agent, data[name]))
+        median = {name: statistics.median(values) for name, values in times.items()}
+        minimum = {name: min(values) for name, values in times.items()}
+        ratio = median["gmf_drive"] / median[label]
+        min_ratio = minimum["gmf_drive"] / minimum[label]
+        print(f"{step_name:<9}{size:>6}{median['gmf_drive'] * MS_PER_S:>9.0f} ({minimum['gmf_drive'] * MS_PER_S:.0f})"
+              f"{median[label] * MS_PER_S:>20.0f} ({minimum[label] * MS_PER_S:.0f}){ratio:>8.2f}{min_ratio:>11.2f}")
 
 
 if __name__ == "__main__":

@@ -38,7 +38,8 @@ from typing import Dict, List, Optional, Tuple
 
 import torch
 
-from navsim_gmf.model.fusion import FUSION_VARIANTS, FusionConfig, SelfAttentionStage, build_fusion_stage
+from navsim_gmf.model.fusion.registry import FUSION_VARIANTS, FusionConfig, build_fusion_stage
+from navsim_gmf.model.fusion.variants.sa import SelfAttentionStage
 from navsim_gmf.model.fusion.self_attention import SelfAttentionFusion, SelfAttentionFusionConfig
 
 FULL_SELF_ATTENTION = "sa_full_cells"

@@ -43,6 +43,9 @@ import torch
 from torch import nn
 
 from navsim_gmf.checkpoint import convert_state_dict
+# DiffusionDrive's prediction and target dicts use TransFuser's names, which ours keep: the keys
+# below index both networks' outputs.
+from navsim_gmf.model.outputs import MODE_TRAJECTORIES_KEY
 from navsim_gmf.tools.memorise import (
     CI_BEV_TARGET,
     CI_CAMERA_SIZE,
@@ -158,7 +161,7 @@ def _train_step(name, net, features, targets, config, optimiser, scheduler, seed
     else:
         predictions = net(features)
         loss = net.compute_loss(features, targets, predictions)
-        layers = predictions["mode_trajectories"].unbind(1)
+        layers = predictions[MODE_TRAJECTORIES_KEY].unbind(1)
     optimiser.zero_grad()
     loss.backward()
     optimiser.step()
@@ -187,7 +190,7 @@ def run_memorisation(args, setting) -> None:
             for eval_seed in DEFAULT_EVAL_SEEDS:
                 torch.manual_seed(eval_seed)
                 out = net(features)
-                modes = captured["modes"] if name == "diffusiondrive" else out["mode_trajectories"][:, -1]
+                modes = captured["modes"] if name == "diffusiondrive" else out[MODE_TRAJECTORIES_KEY][:, -1]
                 per_seed.append(plan_errors(out["trajectory"], modes, targets["trajectory"], anchors))
         net.train()
         return {key: round(float(np.mean([errors[key] for errors in per_seed])), 3) for key in per_seed[0]}

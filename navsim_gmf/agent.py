@@ -20,17 +20,16 @@ from navsim_gmf.checkpoint import load_checkpoint, warm_start
 from navsim_gmf.config import PLAN_FAILURE_RAISE, GMFDriveConfig, resolve_config
 from navsim_gmf.common.errors import UserInputError
 from navsim_gmf.features.builders import GMFFeatureBuilder, GMFTargetBuilder
+from navsim_gmf.geometry import POSE_DIMS, XY_DIMS
 from navsim_gmf.losses import compute_losses
 from navsim_gmf.model.gmf_drive import GMFDriveModel
+from navsim_gmf.model.outputs import TRAJECTORY_KEY
 from navsim_gmf.model.planner.anchors import kinematic_anchor_set, load_anchors
 from navsim_gmf.optim import build_optimizers
 
 logger = logging.getLogger(__name__)
 
 AGENT_NAME = "gmf_drive"
-TRAJECTORY_KEY = "trajectory"
-XY_DIMS = 2
-POSE_DIMS = 3
 # NAVSIM's default trajectory sampling: 8 poses at 0.5 s.
 DEFAULT_POSE_INTERVAL_S = 0.5
 # Where the planner's anchors came from; "placeholder" ones must be replaced by a checkpoint.

@@ -16,7 +16,9 @@ import torch
 
 # Re-exported: the config lives in a Lightning-free module so that importing the agent's config
 # (navsim_gmf.config, the model) does not pay for importing pytorch_lightning.
-from navsim_gmf.callback_config import VisualizationConfig  # noqa: F401
+from navsim_gmf.callback_config import VisualizationConfig  # noqa: F401 - re-exported
+from navsim_gmf.features.keys import BEV_SEMANTIC_KEY, CAMERA_FEATURE_KEY, LIDAR_FEATURE_KEY, TRAJECTORY_KEY
+from navsim_gmf.model.outputs import PlannerOutput
 
 
 class LossComponentsLogger(pl.Callback):
@@ -127,18 +129,16 @@ class VisualizationCallback(pl.Callback):
             agent.train(was_training)
         camera_config = getattr(getattr(getattr(agent, "config", None), "features", None), "camera", None)
         paths = []
+        plan = PlannerOutput.from_predictions(predictions)
+        lidar = features.get(LIDAR_FEATURE_KEY)
+        bev_target, expert = targets.get(BEV_SEMANTIC_KEY), targets.get(TRAJECTORY_KEY)
         for index in range(_batch_size(batch)):
-            modes = predictions.get("mode_trajectories")
-            logits = predictions.get("mode_logits")
-            anchors = predictions.get("mode_anchors")
             paths.append(viz.save_sample_figure(
-                folder / FILENAME_FORMAT.format(epoch=epoch, index=index), features["camera_feature"][index],
-                features.get("lidar_feature", [None] * (index + 1))[index],
-                targets.get("bev_semantic_map", [None] * (index + 1))[index],
-                predictions["trajectory"][index], targets.get("trajectory", [None] * (index + 1))[index],
-                None if modes is None else modes[index, -1], None if logits is None else logits[index, -1],
-                None if anchors is None else anchors[index], cameras=None, camera_config=camera_config,
-                title=f"validation epoch {epoch}, sample {index}"))
+                folder / FILENAME_FORMAT.format(epoch=epoch, index=index), features[CAMERA_FEATURE_KEY][index],
+                None if lidar is None else lidar[index], None if bev_target is None else bev_target[index],
+                plan.trajectory[index], None if expert is None else expert[index],
+                plan.last_layer_modes[index], plan.last_layer_logits[index], plan.mode_anchors[index],
+                cameras=None, camera_config=camera_config, title=f"validation epoch {epoch}, sample {index}"))
         return paths
 
 

@@ -11,7 +11,6 @@ is overridable from the command line, e.g.::
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Mapping, Optional, Union
 

@@ -17,12 +17,19 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Mapping, Tuple
 
+import numpy as np
+
 # NAVSIM's (TransFuser's) LiDAR grid: +-32 m at 0.25 m cells, and its BEV target's 0.25 m pixels.
 NAVSIM_HALF_EXTENT_M = 32.0
 NAVSIM_RESOLUTION_M = 0.25
 NAVSIM_EXTENT_M = (-NAVSIM_HALF_EXTENT_M, NAVSIM_HALF_EXTENT_M)
 # A ResNet's last stage is 1/32 of its input: the grid of BEV tokens of the perception neck.
 RESNET_OUTPUT_STRIDE = 32
+# A pose is (x, y, heading) in the ego frame (m, m, rad); an anchor or a sampling point is (x, y).
+POSE_DIMS = 3
+XY_DIMS = 2
+# A cell's centre lies half a cell from its lower edge (cell i spans [i, i + 1) in cell units).
+CELL_CENTRE = 0.5
 
 
 @dataclass(frozen=True)
@@ -87,3 +94,23 @@ def fill_unset(config: Any, defaults: Mapping[str, Any]) -> Any:
     """
     unset = {name: value for name, value in defaults.items() if getattr(config, name) is None}
     return dataclasses.replace(config, **unset) if unset else config
+
+
+# The corners of a box in its own frame, in units of (length / 2, width / 2): front-left,
+# front-right, rear-right, rear-left (a closed polygon's order).
+BOX_CORNER_SIGNS = ((1.0, 1.0), (1.0, -1.0), (-1.0, -1.0), (-1.0, 1.0))
+
+
+def box_corners_xy(x: Any, y: Any, heading: Any, length: Any, width: Any) -> np.ndarray:
+    """(..., 4, 2) float64 corners of oriented boxes (centre, heading in rad, full length and width),
+    in the order of ``BOX_CORNER_SIGNS``; arguments broadcast against each other.
+
+    NAVSIM's BEV raster needs nuPlan's own arithmetic to reproduce TransFuser's pixels bit for bit:
+    that is ``features.targets.box_corners``, not this.
+    """
+    x, y, heading, length, width = (np.asarray(v, dtype=np.float64) for v in (x, y, heading, length, width))
+    signs = np.asarray(BOX_CORNER_SIGNS)
+    along = signs[:, 0] * (length[..., None] / 2.0)  # (..., 4) offsets along the heading
+    across = signs[:, 1] * (width[..., None] / 2.0)  # (..., 4) offsets to the left
+    cos_h, sin_h = np.cos(heading)[..., None], np.sin(heading)[..., None]
+    return np.stack((x[..., None] + cos_h * along - sin_h * across, y[..., None] + sin_h * along + cos_h * across), -1)

@@ -2,12 +2,11 @@
 
 ``compute_losses(targets, predictions, config) -> (total, components)``.
 
-Targets (NAVSIM/TransFuser target builder): ``trajectory`` (B, P, 3), ``agent_states`` (B, A, 5),
-``agent_labels`` (B, A) bool, ``bev_semantic_map`` (B, H, W) class ids.
-Predictions: the planner's ``mode_trajectories`` (B, L, K, P, 3), ``mode_logits`` (B, L, K),
-``mode_anchors`` (B, K, P, 2); the agent head's ``agent_states`` (B, A, 5), ``agent_labels`` (B, A)
-logits; the BEV head's ``bev_semantic_map`` (B, C, H, W) logits. A component whose weight is 0 is
-skipped and its inputs are not required (ablations without an auxiliary head).
+Targets (``navsim_gmf.features.keys``): the trajectory (B, P, 3), agent states (B, A, 5), agent
+labels (B, A) bool and the BEV semantic map (B, H, W) of class ids. Predictions
+(``navsim_gmf.model.outputs``): the planner's modes, logits and anchors, the agent head's states
+and logits, the BEV head's logits. A component whose weight is 0 is skipped and its inputs are not
+required (ablations without an auxiliary head).
 
 All loss arithmetic runs in float32 with autocast disabled.
 """
@@ -22,8 +21,10 @@ import torch.nn.functional as F
 from scipy.optimize import linear_sum_assignment
 
 from navsim_gmf.common.validation import reject_non_finite
+from navsim_gmf.features import keys as target_keys
+from navsim_gmf.geometry import XY_DIMS
+from navsim_gmf.model import outputs
 
-XY_DIMS = 2
 AGENT_XY = slice(0, 2)
 # Focal-loss reduction over the (B, K) mode logits: "mean" over batch and modes (DiffusionDrive), or
 # "sum_modes": summed over the K modes and averaged over the batch, i.e. normalised by the number of
@@ -204,32 +205,34 @@ def compute_losses(
         components: Dict[str, torch.Tensor] = {}
         terms = []
         if config.trajectory_weight > 0:
+            # The plan itself (outputs.TRAJECTORY_KEY) is not needed: the loss supervises every mode.
             traj = trajectory_loss(
-                _require(predictions, "mode_trajectories", "predictions"),
-                _require(predictions, "mode_logits", "predictions"),
-                _require(predictions, "mode_anchors", "predictions"),
-                _require(targets, "trajectory", "targets"),
+                _require(predictions, outputs.MODE_TRAJECTORIES_KEY, "predictions"),
+                _require(predictions, outputs.MODE_LOGITS_KEY, "predictions"),
+                _require(predictions, outputs.MODE_ANCHORS_KEY, "predictions"),
+                _require(targets, target_keys.TRAJECTORY_KEY, "targets"),
                 config,
             )
             components.update(traj)
             terms.append(config.trajectory_weight * traj["trajectory"])
         if config.agent_class_weight > 0 or config.agent_box_weight > 0:
             cls, box = agent_loss(
-                _require(predictions, "agent_states", "predictions"),
-                _require(predictions, "agent_labels", "predictions"),
-                _require(targets, "agent_states", "targets"),
-                _require(targets, "agent_labels", "targets"),
+                _require(predictions, outputs.AGENT_STATES_KEY, "predictions"),
+                _require(predictions, outputs.AGENT_LABELS_KEY, "predictions"),
+                _require(targets, target_keys.AGENT_STATES_KEY, "targets"),
+                _require(targets, target_keys.AGENT_LABELS_KEY, "targets"),
                 config,
             )
             components["agent_class"], components["agent_box"] = cls, box
             terms.append(config.agent_class_weight * cls + config.agent_box_weight * box)
         if config.bev_semantic_weight > 0:
-            if "bev_semantic_map" not in targets:
-                raise KeyError(f"targets lack 'bev_semantic_map' (present: {sorted(targets)})")
-            logits = _require(predictions, "bev_semantic_map", "predictions")
-            labels = targets["bev_semantic_map"].long()
+            logits = _require(predictions, outputs.BEV_SEMANTIC_MAP_KEY, "predictions")
+            labels = _require(targets, target_keys.BEV_SEMANTIC_KEY, "targets").long()
             if logits.shape[-2:] != labels.shape[-2:]:
-                raise ValueError(f"bev_semantic_map logits {tuple(logits.shape)} and target {tuple(labels.shape)} differ in size")
+                raise ValueError(
+                    f"{outputs.BEV_SEMANTIC_MAP_KEY} logits {tuple(logits.shape)} and target "
+                    f"{tuple(labels.shape)} differ in size"
+                )
             components["bev_semantic"] = F.cross_entropy(logits, labels)
             terms.append(config.bev_semantic_weight * components["bev_semantic"])
         if not terms:

@@ -289,7 +289,7 @@ class _StandInAbstractAgent(torch.nn.Module, ABC):
             features.update(builder.compute_features(agent_input))
         features = {key: value.unsqueeze(0) for key, value in features.items()}
         with torch.no_grad():
-            poses = self.forward(features)["trajectory"].squeeze(0).numpy()
+            poses = self.forward(features)["trajectory"].squeeze(0).numpy()  # NAVSIM's own key
         return make_trajectory(poses, self._trajectory_sampling)
 
     def compute_loss(

@@ -15,13 +15,16 @@ from __future__ import annotations
 import math
 from pathlib import Path
 from dataclasses import dataclass
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import matplotlib
 
 matplotlib.use("Agg")  # headless: scoring machines and CI have no display
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+
+from navsim_gmf.features.camera import UINT8_MAX  # noqa: E402
+from navsim_gmf.model.outputs import PlannerOutput  # noqa: E402
 
 # Figure geometry.
 PANEL_SIZE_INCHES = 2.6
@@ -288,11 +291,36 @@ MAX_LISTED_MODES = 5
 
 
 def to_numpy(value: Any) -> Optional[np.ndarray]:
+    """A tensor (detached, float32, on the CPU) or array-like as an array; None stays None."""
     if value is None:
         return None
     if hasattr(value, "detach"):
         value = value.detach().float().cpu().numpy()
     return np.asarray(value)
+
+
+class PlanArrays(NamedTuple):
+    """What the pictures draw of a plan, as float32 arrays: the last decoder layer only.
+
+    trajectory (B, P, 3), modes (B, K, P, 3), mode_scores (B, K) logits, anchors (B, K, P, 2).
+    """
+
+    trajectory: np.ndarray
+    modes: np.ndarray
+    mode_scores: np.ndarray
+    anchors: np.ndarray
+
+    @classmethod
+    def from_predictions(cls, predictions: Any) -> "PlanArrays":
+        """From the network's prediction dict (checked by :class:`PlannerOutput`)."""
+        plan = PlannerOutput.from_predictions(predictions)
+        return cls(to_numpy(plan.trajectory), to_numpy(plan.last_layer_modes), to_numpy(plan.last_layer_logits),
+                   to_numpy(plan.mode_anchors))
+
+    @classmethod
+    def concatenate(cls, parts: Sequence["PlanArrays"]) -> "PlanArrays":
+        """Batches joined along B."""
+        return cls(*(np.concatenate(field) for field in zip(*parts)))
 
 
 def bev_semantic_rgb(semantic: np.ndarray) -> np.ndarray:
@@ -305,15 +333,17 @@ def bev_semantic_rgb(semantic: np.ndarray) -> np.ndarray:
 
 
 def camera_image_hwc(camera_feature: np.ndarray) -> np.ndarray:
-    """(3, H, W) float [0, 1] camera feature (or (H, W, 3) uint8/float) -> (H, W, 3) float [0, 1]."""
+    """(3, H, W) camera feature, float in [0, 1] or uint8 as cached (features.storage), or an
+    (H, W, 3) picture -> (H, W, 3) float [0, 1]."""
+    stored_as_uint8 = str(getattr(camera_feature, "dtype", "")).endswith("uint8")
     image = to_numpy(camera_feature)
     if image.ndim != 3:
         raise ValueError(f"camera image must be 3-D, got {image.shape}")
     if image.shape[0] == 3 and image.shape[2] != 3:
         image = np.transpose(image, (1, 2, 0))
     image = image.astype(np.float64)
-    if image.max(initial=0.0) > 1.0:
-        image = image / 255.0
+    if stored_as_uint8 or image.max(initial=0.0) > 1.0:
+        image = image / UINT8_MAX
     return np.clip(image, 0.0, 1.0)
 
 

@@ -14,51 +14,18 @@ from navsim_gmf.checkpoint import CheckpointMismatchError
 from navsim_gmf.config import resolve_config
 from navsim_gmf.model.fusion.registry import FUSION_VARIANTS
 from navsim_gmf.model.planner.anchors import save_anchors
-from navsim_gmf.tools.presets import preset
 
 BATCH = 2
 
 
-def tiny_config(**overrides):
-    config = preset("small_cpu")
-    config["use_builtin_anchors"] = True
-    for dotted, value in overrides.items():
-        node = config
-        *parents, leaf = dotted.split(".")
-        for key in parents:
-            node = node.setdefault(key, {})
-        node[leaf] = value
-    return config
-
-
-def fake_batch(agent: GMFDriveAgent, batch: int = BATCH, seed: int = 0):
-    generator = torch.Generator().manual_seed(seed)
-    cfg = agent.config
-    pillars = cfg.features.pillars
-    features = {
-        "camera_feature": torch.rand(batch, *cfg.features.camera.output_shape, generator=generator),
-        "lidar_feature": torch.rand(batch, pillars.num_channels, *pillars.grid_shape, generator=generator),
-        "status_feature": torch.rand(batch, 8, generator=generator),
-    }
-    steps = torch.arange(1, 9, dtype=torch.float32)
-    trajectory = torch.stack([steps * 2.0, 0.1 * steps, torch.zeros(8)], dim=-1)
-    targets = {
-        "trajectory": trajectory.expand(batch, -1, -1).clone(),
-        "agent_states": torch.rand(batch, 30, 5, generator=generator) * 10,
-        "agent_labels": torch.rand(batch, 30, generator=generator) > 0.8,
-        "bev_semantic_map": torch.randint(0, 7, (batch, 128, 256), generator=generator),
-    }
-    return features, targets
-
-
 @pytest.fixture(scope="module")
-def agent():
+def agent(small_agent_config):
     torch.manual_seed(0)
-    return GMFDriveAgent(tiny_config())
+    return GMFDriveAgent(small_agent_config())
 
 
-def test_forward_outputs_and_loss_components(agent):
-    features, targets = fake_batch(agent)
+def test_forward_outputs_and_loss_components(agent, random_agent_batch):
+    features, targets = random_agent_batch(agent)
     agent.train()
     predictions = agent(features)
     assert predictions["trajectory"].shape == (BATCH, 8, 3)
@@ -70,10 +37,10 @@ def test_forward_outputs_and_loss_components(agent):
 
 
 @pytest.mark.parametrize("variant", FUSION_VARIANTS)
-def test_every_variant_trains_with_gradients_everywhere(variant):
+def test_every_variant_trains_with_gradients_everywhere(variant, small_agent_config, random_agent_batch):
     torch.manual_seed(0)
-    agent = GMFDriveAgent(tiny_config(**{"backbone.fusion.variant": variant}))
-    features, targets = fake_batch(agent)
+    agent = GMFDriveAgent(small_agent_config(**{"backbone.fusion.variant": variant}))
+    features, targets = random_agent_batch(agent)
     agent.train()
     loss = agent.compute_loss(features, targets, agent(features))
     loss.backward()
@@ -83,19 +50,19 @@ def test_every_variant_trains_with_gradients_everywhere(variant):
 
 
 @pytest.mark.parametrize("kind,channels", [("8d", 8), ("histogram", 1)])
-def test_pillar_kinds_change_lidar_channels(kind, channels):
-    agent = GMFDriveAgent(tiny_config(**{"features.pillars.kind": kind}))
-    features, _ = fake_batch(agent)
+def test_pillar_kinds_change_lidar_channels(kind, channels, small_agent_config, random_agent_batch):
+    agent = GMFDriveAgent(small_agent_config(**{"features.pillars.kind": kind}))
+    features, _ = random_agent_batch(agent)
     assert features["lidar_feature"].shape[1] == channels
     agent.eval()
     with torch.no_grad():
         assert agent(features)["trajectory"].shape == (BATCH, 8, 3)
 
 
-def test_optimisation_step_reduces_loss_on_fixed_batch():
+def test_optimisation_step_reduces_loss_on_fixed_batch(small_agent_config, random_agent_batch):
     torch.manual_seed(0)
-    agent = GMFDriveAgent(tiny_config(**{"optimizer.lr": 1e-3}))
-    features, targets = fake_batch(agent)
+    agent = GMFDriveAgent(small_agent_config(**{"optimizer.lr": 1e-3}))
+    features, targets = random_agent_batch(agent)
     optimizer = agent.get_optimizers()["optimizer"]
     agent.train()
     losses = []
@@ -111,27 +78,27 @@ def test_optimisation_step_reduces_loss_on_fixed_batch():
 
 
 @pytest.mark.parametrize("steps", [1, 2, 3])
-def test_ddim_steps_give_finite_batch1_cpu_plans(agent, steps):
+def test_ddim_steps_give_finite_batch1_cpu_plans(agent, steps, random_agent_batch):
     agent.eval()
-    features, _ = fake_batch(agent, batch=1)
+    features, _ = random_agent_batch(agent, batch=1)
     with torch.no_grad():
-        predictions = agent.model.planner  # the planner accepts the step count directly
         out = agent.model.backbone(features["camera_feature"], features["lidar_feature"])
         neck = agent.model.neck(out.bev_feature, features["status_feature"])
-        plan = predictions(neck.ego_query, neck.agent_queries, out.bev_feature_upscale, neck.bev_tokens,
-                           num_inference_steps=steps)
-    assert plan["trajectory"].shape == (1, 8, 3)
-    assert torch.isfinite(plan["trajectory"]).all()
+        # The planner accepts the step count directly.
+        plan = agent.model.planner(neck.ego_query, neck.agent_queries, out.bev_feature_upscale, neck.bev_tokens,
+                                   num_inference_steps=steps)
+    assert plan.trajectory.shape == (1, 8, 3)
+    assert torch.isfinite(plan.trajectory).all()
 
 
-def test_checkpoint_round_trip_gives_identical_trajectories(agent, tmp_path):
-    features, _ = fake_batch(agent, batch=1, seed=3)
+def test_checkpoint_round_trip_gives_identical_trajectories(agent, tmp_path, small_agent_config, random_agent_batch):
+    features, _ = random_agent_batch(agent, batch=1, seed=3)
     agent.eval()
     with torch.no_grad():
         expected = agent(features)["trajectory"]
     path = tmp_path / "epoch=0-step=1.ckpt"
     torch.save({"state_dict": {f"agent.{k}": v for k, v in agent.state_dict().items()}}, path)
-    restored = GMFDriveAgent(tiny_config(use_builtin_anchors=False), checkpoint_path=str(path))
+    restored = GMFDriveAgent(small_agent_config(use_builtin_anchors=False), checkpoint_path=str(path))
     with pytest.raises(AnchorsMissingError, match="navsim-gmf anchors"):
         restored.get_optimizers()
     restored.initialize()
@@ -141,21 +108,21 @@ def test_checkpoint_round_trip_gives_identical_trajectories(agent, tmp_path):
     torch.testing.assert_close(restored.model.planner.anchors, agent.model.planner.anchors)
 
 
-def test_mismatched_checkpoint_lists_the_key_diff(agent, tmp_path):
+def test_mismatched_checkpoint_lists_the_key_diff(agent, tmp_path, small_agent_config):
     path = tmp_path / "sa.ckpt"
-    sa_agent = GMFDriveAgent(tiny_config(**{"backbone.fusion.variant": "sa"}))
+    sa_agent = GMFDriveAgent(small_agent_config(**{"backbone.fusion.variant": "sa"}))
     torch.save({"state_dict": {f"agent.{k}": v for k, v in sa_agent.state_dict().items()}}, path)
-    target = GMFDriveAgent(tiny_config(), checkpoint_path=str(path))
+    target = GMFDriveAgent(small_agent_config(), checkpoint_path=str(path))
     with pytest.raises(CheckpointMismatchError) as info:
         target.initialize()
     assert info.value.missing and info.value.unexpected
     assert "missing" in str(info.value) and "unexpected" in str(info.value)
 
 
-def test_anchor_file_is_required_to_train(tmp_path):
-    config = tiny_config(use_builtin_anchors=False)
+def test_anchor_file_is_required_to_train(tmp_path, small_agent_config, random_agent_batch):
+    config = small_agent_config(use_builtin_anchors=False)
     agent = GMFDriveAgent(config)
-    features, _ = fake_batch(agent)
+    features, _ = random_agent_batch(agent)
     agent.train()
     with pytest.raises(AnchorsMissingError, match="anchors_path"):
         agent(features)
@@ -170,32 +137,32 @@ def test_anchor_file_is_required_to_train(tmp_path):
         GMFDriveAgent({**config, "anchors_path": str(wrong)})
 
 
-def test_bad_features_and_config_errors_name_the_problem(agent):
-    features, _ = fake_batch(agent, batch=1)
+def test_bad_features_and_config_errors_name_the_problem(agent, small_agent_config, random_agent_batch):
+    features, _ = random_agent_batch(agent, batch=1)
     agent.eval()
     with pytest.raises(KeyError, match="lidar_feature"):
         agent({k: v for k, v in features.items() if k != "lidar_feature"})
     with pytest.raises(ValueError, match="pillar kind"):
         agent({**features, "lidar_feature": features["lidar_feature"][:, :1]})
     with pytest.raises(ValueError, match="backbone.lidar_in_channels"):
-        resolve_config(tiny_config(**{"features.pillars.kind": "8d", "backbone.lidar_in_channels": 14}))
+        resolve_config(small_agent_config(**{"features.pillars.kind": "8d", "backbone.lidar_in_channels": 14}))
 
 
-def test_narrow_last_stage_is_followed_by_the_neck():
+def test_narrow_last_stage_is_followed_by_the_neck(small_agent_config, random_agent_batch):
     narrow = {"backbone.stage_channels": [16, 32, 64, 128]}
-    assert resolve_config(tiny_config(**narrow)).neck.bev_channels == 128  # derived
+    assert resolve_config(small_agent_config(**narrow)).neck.bev_channels == 128  # derived
     with pytest.raises(ValueError, match="neck.bev_channels=512 but the LiDAR branch's last stage width gives 128"):
-        resolve_config(tiny_config(**narrow, **{"neck.bev_channels": 512}))
+        resolve_config(small_agent_config(**narrow, **{"neck.bev_channels": 512}))
     torch.manual_seed(0)
-    agent = GMFDriveAgent(tiny_config(**narrow))
-    features, targets = fake_batch(agent)
+    agent = GMFDriveAgent(small_agent_config(**narrow))
+    features, targets = random_agent_batch(agent)
     agent.train()
     assert torch.isfinite(agent.compute_loss(features, targets, agent(features)))
 
 
-def test_small_preset_pools_sa_tokens_to_the_last_stage_grid():
+def test_small_preset_pools_sa_tokens_to_the_last_stage_grid(small_agent_config):
     """TransFuser's token grid is its inputs' stride-32 grid; the preset keeps that rule at its sizes."""
-    config = resolve_config(tiny_config(**{"backbone.fusion.variant": "sa"}))
+    config = resolve_config(small_agent_config(**{"backbone.fusion.variant": "sa"}))
     sa = config.backbone.fusion.self_attention
     camera_h, camera_w = config.features.camera.output_shape[1:]
     lidar_h, lidar_w = config.features.pillars.grid_shape
@@ -212,14 +179,14 @@ def test_sensor_config_and_builders(agent):
     assert agent.name() == "gmf_drive"
 
 
-def test_trajectory_sampling_dict_and_mismatch():
-    agent = GMFDriveAgent(tiny_config(), trajectory_sampling={"time_horizon": 4, "interval_length": 0.5})
+def test_trajectory_sampling_dict_and_mismatch(small_agent_config):
+    agent = GMFDriveAgent(small_agent_config(), trajectory_sampling={"time_horizon": 4, "interval_length": 0.5})
     assert agent._trajectory_sampling.num_poses == 8
     with pytest.raises(ValueError, match="planner.num_poses"):
-        GMFDriveAgent(tiny_config(), trajectory_sampling={"time_horizon": 3, "interval_length": 0.5})
+        GMFDriveAgent(small_agent_config(), trajectory_sampling={"time_horizon": 3, "interval_length": 0.5})
 
 
-def test_compute_trajectory_returns_cpu_float32_trajectory(agent):
+def test_compute_trajectory_returns_cpu_float32_trajectory(agent, random_agent_batch):
     class FakeBuilder:
         def __init__(self, features):
             self.features = features
@@ -227,7 +194,7 @@ def test_compute_trajectory_returns_cpu_float32_trajectory(agent):
         def compute_features(self, agent_input):
             return self.features
 
-    features, _ = fake_batch(agent, batch=1)
+    features, _ = random_agent_batch(agent, batch=1)
     unbatched = {k: v[0] for k, v in features.items()}
     clone = copy.deepcopy(agent)
     clone.get_feature_builders = lambda: [FakeBuilder(unbatched)]
@@ -236,14 +203,14 @@ def test_compute_trajectory_returns_cpu_float32_trajectory(agent):
     assert trajectory.poses.dtype == np.float32 and trajectory.poses.shape == (8, 3)
 
 
-def test_training_callbacks_draw_validation_pictures_unless_disabled():
+def test_training_callbacks_draw_validation_pictures_unless_disabled(small_agent_config):
     from navsim_gmf.callbacks import LossComponentsLogger, VisualizationCallback
 
     torch.manual_seed(0)
-    callbacks = GMFDriveAgent(tiny_config(**{"visualization.num_samples": 2})).get_training_callbacks()
+    callbacks = GMFDriveAgent(small_agent_config(**{"visualization.num_samples": 2})).get_training_callbacks()
     assert [type(c) for c in callbacks] == [LossComponentsLogger, VisualizationCallback]
     assert callbacks[1].num_samples == 2
-    quiet = GMFDriveAgent(tiny_config(**{"visualization.enabled": False})).get_training_callbacks()
+    quiet = GMFDriveAgent(small_agent_config(**{"visualization.enabled": False})).get_training_callbacks()
     assert [type(c) for c in quiet] == [LossComponentsLogger]
     with pytest.raises(ValueError, match="visualization.every_n_epochs"):
-        resolve_config(tiny_config(**{"visualization.every_n_epochs": 0}))
+        resolve_config(small_agent_config(**{"visualization.every_n_epochs": 0}))

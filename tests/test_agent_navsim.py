@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import inspect
 from pathlib import Path
-from typing import Any, Dict, List
+from typing import Any, List
 
 import numpy as np
 import pytest
@@ -58,10 +58,6 @@ STRAIGHT_COMMAND = np.array([0, 1, 0, 0])
 
 def small_overrides() -> List[str]:
     return preset_overrides("small_cpu", builtin_anchors=True)
-
-
-def small_config() -> Dict[str, Any]:
-    return {**preset("small_cpu"), "use_builtin_anchors": True}
 
 
 def scene_loader(split, sensor_config) -> Any:
@@ -224,24 +220,24 @@ def test_lightning_module_fits_two_steps_on_navsim_dataset(split, hydra_agent, t
     assert any(changed)
 
 
-def test_v2_trajectory_sampling_reaches_the_base_class():
+def test_v2_trajectory_sampling_reaches_the_base_class(small_agent_config):
     if navsim_api.NAVSIM_VERSION != navsim_api.VERSION_V2:
         pytest.skip("AbstractAgent(trajectory_sampling) is NAVSIM v2 API; this NAVSIM is v1.1")
     sampling = navsim_api.TrajectorySampling(time_horizon=NUM_POSES * INTERVAL_S, interval_length=INTERVAL_S)
-    agent = GMFDriveAgent(small_config(), trajectory_sampling=sampling)
+    agent = GMFDriveAgent(small_agent_config(), trajectory_sampling=sampling)
     assert agent._trajectory_sampling is sampling
     trajectory = agent.compute_trajectory(full_resolution_agent_input(seed=1))
     assert_navsim_trajectory(trajectory)
     assert trajectory.trajectory_sampling is sampling
     with pytest.raises(ValueError, match="planner.num_poses"):
-        GMFDriveAgent(small_config(), trajectory_sampling=navsim_api.TrajectorySampling(num_poses=10, interval_length=0.1))
+        GMFDriveAgent(small_agent_config(), trajectory_sampling=navsim_api.TrajectorySampling(num_poses=10, interval_length=0.1))
 
 
-def test_v1_trajectory_uses_navsim_default_sampling():
+def test_v1_trajectory_uses_navsim_default_sampling(small_agent_config):
     if navsim_api.NAVSIM_VERSION != navsim_api.VERSION_V1:
         pytest.skip("AbstractAgent() without trajectory_sampling is NAVSIM v1.1 API; this NAVSIM is v2")
     assert "trajectory_sampling" not in inspect.signature(AbstractAgent.__init__).parameters
-    agent = GMFDriveAgent(small_config())  # v1.1 scripts construct it without a sampling
+    agent = GMFDriveAgent(small_agent_config())  # v1.1 scripts construct it without a sampling
     trajectory = agent.compute_trajectory(full_resolution_agent_input(seed=1))
     assert_navsim_trajectory(trajectory)
     default = navsim_dataclasses.Trajectory(np.zeros((NUM_POSES, POSE_DIMS), np.float32)).trajectory_sampling

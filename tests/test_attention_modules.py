@@ -3,7 +3,6 @@ TransFuser self-attention baseline stage."""
 
 from __future__ import annotations
 
-import math
 
 import pytest
 import torch
@@ -14,10 +13,8 @@ from navsim_gmf.model.fusion.channel_attention import ChannelAttentionAlign, Cha
 from navsim_gmf.model.fusion.cross_attention import (
     CrossAttentionConfig,
     GatedCrossAttention,
-    multi_head_attention,
-    multi_head_attention_ref,
-    sine_position_2d,
 )
+from navsim_gmf.ops.numerics import sine_position_2d
 from navsim_gmf.model.fusion.hca import (
     HCAConfig,
     HierarchicalDeformableCrossAttention,
@@ -139,16 +136,6 @@ def test_cross_attention_shapes_at_transfuser_scales(stage):
     assert out.shape == lidar.shape
 
 
-def test_multi_head_attention_matches_reference_float64():
-    query, key, value = _randn(2, 7, 8, dtype=torch.float64), _randn(2, 5, 8, seed=1, dtype=torch.float64), \
-        _randn(2, 5, 8, seed=2, dtype=torch.float64)
-    ref = multi_head_attention_ref(query, key, value, heads=2)
-    torch.testing.assert_close(multi_head_attention(query, key, value, heads=2), ref, rtol=0.0, atol=1e-12)
-    explicit, weights = multi_head_attention(query, key, value, heads=2, return_weights=True)
-    torch.testing.assert_close(explicit, ref, rtol=0.0, atol=1e-12)
-    assert weights.shape == (2, 2, 7, 5)
-
-
 def test_cross_attention_weights_sum_to_one_and_paths_agree():
     module = GatedCrossAttention(CrossAttentionConfig(num_heads=4), 16, 8).double().eval()
     bev, image = _randn(1, 16, 6, 5, dtype=torch.float64), _randn(1, 8, 16, 64, seed=1, dtype=torch.float64)
@@ -190,16 +177,6 @@ def test_cross_attention_query_pos_and_batch_independence():
     sine = sine_position_2d(4, 4, 8, bev.device).T.reshape(1, 8, 4, 4)
     torch.testing.assert_close(module(bev, image, query_pos=sine.expand(2, -1, -1, -1)), both)
     assert not torch.allclose(module(bev, image, query_pos=torch.zeros_like(bev)), both)
-
-
-def test_sine_position_2d_values():
-    code = sine_position_2d(2, 3, 4, torch.device("cpu"), torch.float64)  # one frequency per axis
-    row, col = 1, 2
-    angle_row = (row + 0.5) / 2 * 2 * math.pi
-    angle_col = (col + 0.5) / 3 * 2 * math.pi
-    expected = torch.tensor([math.sin(angle_row), math.cos(angle_row), math.sin(angle_col), math.cos(angle_col)],
-                            dtype=torch.float64)
-    torch.testing.assert_close(code[row * 3 + col], expected, rtol=0.0, atol=1e-12)
 
 
 @pytest.mark.parametrize("stage", [0, 3])

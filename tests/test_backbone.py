@@ -16,7 +16,7 @@ from navsim_gmf.model.backbone import (
     _stage_module_groups,
     create_image_encoder,
 )
-from navsim_gmf.model.fusion import FUSION_VARIANTS, FusionConfig
+from navsim_gmf.model.fusion.registry import FUSION_VARIANTS, FusionConfig
 from navsim_gmf.model.fusion.cross_attention import CrossAttentionConfig
 from navsim_gmf.model.fusion.hca import HCAConfig
 
@@ -30,13 +30,7 @@ IMAGE_SIZE = (32, 128)
 LIDAR_SIZE = (32, 32)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def single_thread():
-    """One intra-op thread: on the shared 2-core CPU, oversubscribed OpenMP threads are 5-10x slower."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def fast_config(variant: str = "gmf", **overrides) -> BackboneConfig:

@@ -21,14 +21,8 @@ from navsim_gmf.ops.scan import diagonal_scan_ref
 STAGES = [(64, 64), (128, 32), (256, 16), (512, 8)]
 
 
-def _assert_all_grads(module):
-    for name, p in module.named_parameters():
-        assert p.grad is not None, f"{name} received no gradient"
-        assert torch.isfinite(p.grad).all(), f"{name} has a non-finite gradient"
-
-
 @pytest.mark.parametrize("channels,side", STAGES)
-def test_stage_shapes_and_every_parameter_gets_a_gradient(channels, side):
+def test_stage_shapes_and_every_parameter_gets_a_gradient(channels, side, assert_all_grads):
     torch.manual_seed(0)
     block = BEVSSMBlock(BEVSSMConfig(), channels)
     x = torch.randn(1, channels, side, side)
@@ -36,7 +30,7 @@ def test_stage_shapes_and_every_parameter_gets_a_gradient(channels, side):
     assert out.shape == x.shape and torch.isfinite(out).all()
     assert weights.shape == (1, len(ALL_PATHS)) and weights.dtype == torch.float32
     out.square().mean().backward()
-    _assert_all_grads(block)
+    assert_all_grads(block)
 
 
 def test_fusion_weights_are_a_softmax_per_sample():
@@ -64,7 +58,7 @@ def test_adaptive_fusion_is_the_softmax_weighted_sum_of_its_inputs():
     assert single is paths[0] and torch.equal(one, torch.ones(2, 1, dtype=torch.float64))
 
 
-def test_bf16_autocast_and_batch_one_inference():
+def test_bf16_autocast_and_batch_one_inference(assert_all_grads):
     torch.manual_seed(2)
     block = BEVSSMBlock(BEVSSMConfig(), 32)
     x = torch.randn(2, 32, 16, 16)
@@ -72,7 +66,7 @@ def test_bf16_autocast_and_batch_one_inference():
         out = block(x)
     assert torch.isfinite(out.float()).all()
     out.float().sum().backward()
-    _assert_all_grads(block)
+    assert_all_grads(block)
     block.eval()
     with torch.no_grad():
         single = block(x[:1])
@@ -157,12 +151,12 @@ def test_scan_is_causal_along_its_order():
         BEVSSMConfig(paths=("raster",), residual=False, scan_line_axis="y"),
     ],
 )
-def test_ablations_run_and_train_every_parameter(config):
+def test_ablations_run_and_train_every_parameter(config, assert_all_grads):
     block = BEVSSMBlock(config, 16)
     out, weights = block(torch.randn(2, 16, 8, 8), return_weights=True)
     assert weights.shape == (2, len(config.paths))
     out.sum().backward()
-    _assert_all_grads(block)
+    assert_all_grads(block)
     assert (block.positional is None) == (not config.positional_encoding)
     assert hasattr(block.ssm, "decay_rho") == config.ssm.distance_decay
 

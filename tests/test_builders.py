@@ -22,6 +22,7 @@ from navsim_gmf.features.builders import (
 )
 from navsim_gmf.features.camera import CameraConfig, stitch_front_cameras
 from navsim_gmf.features.pillars import PillarConfig, compute_pillar_features, normalize_pillar_features
+from navsim_gmf.features.storage import decode_features, transfuser_layout
 from navsim_gmf.features.targets import BEV_ROAD, BEV_VEHICLES, TargetConfig
 from navsim_gmf.navsim_api import AbstractFeatureBuilder, AbstractTargetBuilder
 
@@ -77,14 +78,16 @@ def test_feature_builder_outputs_last_frame_features():
     agent_input = duck_agent_input()
     features = GMFFeatureBuilder(small_feature_config()).compute_features(agent_input)
     assert set(features) == {"camera_feature", "lidar_feature", "status_feature"}
-    assert all(isinstance(value, torch.Tensor) and value.dtype == torch.float32 for value in features.values())
+    # The default storage (features/storage.py): the camera as its uint8 image, LiDAR as float16.
+    assert {key: value.dtype for key, value in features.items()} == {
+        "camera_feature": torch.uint8, "lidar_feature": torch.float16, "status_feature": torch.float32}
     last = agent_input.cameras[-1]
     expected_camera = stitch_front_cameras(last.cam_l0.image, last.cam_f0.image, last.cam_r0.image, SMALL_CAMERA)
-    np.testing.assert_array_equal(features["camera_feature"].numpy(), expected_camera)
+    np.testing.assert_array_equal(decode_features(features)["camera_feature"].numpy(), expected_camera)
     points = agent_input.lidars[-1].lidar_pc.T
     expected_lidar = normalize_pillar_features(compute_pillar_features(points, SMALL_PILLARS), SMALL_PILLARS)
     assert features["lidar_feature"].shape == (14, 32, 32)
-    np.testing.assert_array_equal(features["lidar_feature"].numpy(), expected_lidar)
+    np.testing.assert_array_equal(features["lidar_feature"].numpy(), expected_lidar.astype(np.float16))
     np.testing.assert_array_equal(
         features["status_feature"].numpy(), np.float32([0, 0, 0, 1, 3.0, 0.5, 0.1, -0.2])
     )
@@ -92,7 +95,7 @@ def test_feature_builder_outputs_last_frame_features():
 
 def test_feature_builder_history_index_and_raw_lidar():
     agent_input = duck_agent_input()
-    config = small_feature_config(history_index=1, normalize_lidar=False)
+    config = small_feature_config(history_index=1, normalize_lidar=False, storage=transfuser_layout())
     features = GMFFeatureBuilder(config).compute_features(agent_input)
     np.testing.assert_array_equal(features["status_feature"].numpy()[:5], [0, 1, 0, 0, 1.0])
     raw = compute_pillar_features(agent_input.lidars[1].lidar_pc.T, SMALL_PILLARS)
@@ -277,7 +280,12 @@ def test_feature_builder_matches_navsim_transfuser_with_histogram_lidar():
         )
     agent_input = AgentInput(ego_statuses=statuses, cameras=cameras, lidars=lidars)
     reference = TransfuserFeatureBuilder(TransfuserConfig()).compute_features(agent_input)
-    ours = GMFFeatureBuilder(FeatureConfig(pillars=PillarConfig(kind="histogram"))).compute_features(agent_input)
+    layout = FeatureConfig(pillars=PillarConfig(kind="histogram"), storage=transfuser_layout())
+    ours = GMFFeatureBuilder(layout).compute_features(agent_input)
+    # The default (uint8 camera) decodes to TransFuser's float32 camera bit for bit.
+    compact = GMFFeatureBuilder(FeatureConfig(pillars=PillarConfig(kind="histogram"))).compute_features(agent_input)
+    assert compact["camera_feature"].dtype == torch.uint8
+    np.testing.assert_array_equal(decode_features(compact)["camera_feature"].numpy(), reference["camera_feature"].numpy())
     assert set(ours) == set(reference)
     for key in reference:
         assert ours[key].shape == reference[key].shape, key

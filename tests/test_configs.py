@@ -11,10 +11,17 @@ from hydra.plugins.search_path_plugin import SearchPathPlugin
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
-from navsim_gmf.tools.ablations import ABLATION_ROWS, CONFIG_DIR, DIFFUSIONDRIVE_ROW, ablation_config, rendered_files
+from navsim_gmf.tools.ablations import (
+    ABLATION_ROWS,
+    CONFIG_DIR,
+    DIFFUSIONDRIVE_ROW,
+    PAPER_ABLATIONS,
+    PAPER_SYSTEM_ROWS,
+    ablation_config,
+    rendered_files,
+)
 from navsim_gmf.config import resolve_config
 from navsim_gmf.features.pillars import PillarConfig
-from navsim_gmf.model.fusion.registry import PAPER_ABLATIONS, PAPER_SYSTEM_ROWS
 
 
 def test_shipped_yaml_matches_the_dataclasses():

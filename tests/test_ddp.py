@@ -11,7 +11,7 @@ import datetime
 import os
 import socket
 from pathlib import Path
-from typing import List, Tuple
+from typing import Any, Dict, List, Tuple
 
 import pytest
 import torch
@@ -21,7 +21,6 @@ from torch.distributed.algorithms.ddp_comm_hooks import default_hooks
 from torch.nn.parallel import DistributedDataParallel
 
 from navsim_gmf.agent import GMFDriveAgent
-from navsim_gmf.tools.presets import preset
 
 WORLD_SIZE = 2
 BATCH_PER_RANK = 1  # CPU time: one sample per rank is enough to tell the ranks apart
@@ -50,13 +49,6 @@ def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.bind((HOST, 0))
         return int(sock.getsockname()[1])
-
-
-def small_agent_config():
-    config = preset("small_cpu")
-    config["use_builtin_anchors"] = True
-    config["optimizer"] = {"lr": LEARNING_RATE}
-    return config
 
 
 def rank_batch(agent: GMFDriveAgent, rank: int):
@@ -106,7 +98,7 @@ def recording_allreduce_hook(record: List[Tuple[int, torch.Tensor, torch.Tensor]
     return default_hooks.allreduce_hook(None, bucket).then(keep_result)
 
 
-def ddp_worker(rank: int, world_size: int, port: int, out_dir: str) -> None:
+def ddp_worker(rank: int, world_size: int, port: int, out_dir: str, config: Dict[str, Any]) -> None:
     """One rank: one synchronised forward/backward and an optimiser step; saves what it saw."""
     torch.set_num_threads(1)  # two ranks share the machine's cores
     # Gloo picks its interface from the hostname; pin it to loopback so the test never leaves localhost.
@@ -117,7 +109,7 @@ def ddp_worker(rank: int, world_size: int, port: int, out_dir: str) -> None:
     )
     try:
         torch.manual_seed(INIT_SEED)
-        agent = GMFDriveAgent(small_agent_config())
+        agent = GMFDriveAgent(config)
         agent.train()
         optimizer = agent.get_optimizers()["optimizer"]
         model = DistributedDataParallel(agent, find_unused_parameters=False)
@@ -147,9 +139,14 @@ def ddp_worker(rank: int, world_size: int, port: int, out_dir: str) -> None:
 
 
 @pytest.fixture(scope="module")
-def ddp_results(tmp_path_factory):
+def ddp_config(small_agent_config) -> Dict[str, Any]:
+    return small_agent_config(**{"optimizer.lr": LEARNING_RATE})
+
+
+@pytest.fixture(scope="module")
+def ddp_results(tmp_path_factory, ddp_config):
     out_dir = tmp_path_factory.mktemp("ddp")
-    mp.spawn(ddp_worker, args=(WORLD_SIZE, free_port(), str(out_dir)), nprocs=WORLD_SIZE, join=True)
+    mp.spawn(ddp_worker, args=(WORLD_SIZE, free_port(), str(out_dir), ddp_config), nprocs=WORLD_SIZE, join=True)
     return [torch.load(out_dir / f"rank{rank}.pt") for rank in range(WORLD_SIZE)]
 
 
@@ -179,9 +176,9 @@ def test_gradients_are_the_mean_of_the_local_gradients_on_every_rank(ddp_results
     assert torch.isfinite(first["grads"]).all()
 
 
-def test_step_keeps_the_replicas_identical(ddp_results):
+def test_step_keeps_the_replicas_identical(ddp_results, ddp_config):
     first, second = ddp_results
     torch.testing.assert_close(first["params"], second["params"], rtol=0, atol=0)
     torch.manual_seed(INIT_SEED)
-    initial = torch.cat([p.detach().reshape(-1) for p in GMFDriveAgent(small_agent_config()).parameters()])
+    initial = torch.cat([p.detach().reshape(-1) for p in GMFDriveAgent(ddp_config).parameters()])
     assert not torch.equal(initial, first["params"])  # the step changed the weights

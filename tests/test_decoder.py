@@ -14,10 +14,9 @@ from navsim_gmf.model.planner.decoder import (
     TruncatedDiffusionPlanner,
     bev_bilinear_sample,
     bev_bilinear_sample_ref,
-    sine_embedding,
-    timestep_embedding,
     waypoint_embedding,
 )
+from navsim_gmf.ops.numerics import sine_embedding
 
 D, K, A, P = 32, 6, 5, 8
 TOKENS = 2  # the neck's token grid side in these tests
@@ -56,13 +55,13 @@ def test_output_shapes_train_and_eval():
     for training in (True, False):
         planner.train(training)
         out = planner(*_inputs())
-        assert out["trajectory"].shape == (2, P, 3)
-        assert out["mode_trajectories"].shape == (2, 2, K, P, 3)
-        assert out["mode_logits"].shape == (2, 2, K)
-        assert out["mode_anchors"].shape == (2, K, P, 2)
-        best = out["mode_logits"][:, -1].argmax(-1)
-        assert torch.equal(out["trajectory"], out["mode_trajectories"][torch.arange(2), -1, best])
-        assert out["trajectory"][..., 2].abs().max() <= torch.pi
+        assert out.trajectory.shape == (2, P, 3)
+        assert out.mode_trajectories.shape == (2, 2, K, P, 3)
+        assert out.mode_logits.shape == (2, 2, K)
+        assert out.mode_anchors.shape == (2, K, P, 2)
+        best = out.mode_logits[:, -1].argmax(-1)
+        assert torch.equal(out.trajectory, out.mode_trajectories[torch.arange(2), -1, best])
+        assert out.trajectory[..., 2].abs().max() <= torch.pi
 
 
 def test_defaults_are_diffusiondrives_and_our_additions_are_off():
@@ -125,32 +124,12 @@ def test_deformable_sampler_with_zero_offsets_reads_the_waypoint_cell():
     assert sampler(torch.randn(1, 1, D), points, value).abs().max() == 0.0
 
 
-def test_sine_embedding_values():
-    embed = sine_embedding(torch.tensor([[0.0, 0.5]]), 4)
-    assert embed.shape == (1, 8)
-    # Channel pairs (sin, cos) at frequencies 1 and 1/100 of 2*pi*v.
-    expected_x = torch.tensor([0.0, 1.0, 0.0, 1.0])
-    v = 0.5 * 2 * math.pi
-    expected_y = torch.tensor([math.sin(v), math.cos(v), math.sin(v / 100), math.cos(v / 100)])
-    torch.testing.assert_close(embed[0], torch.cat([expected_x, expected_y]))
-
-
 def test_waypoint_embedding_puts_y_first():
     """DiffusionDrive's gen_sineembed_for_position concatenates (y, x)."""
     point = torch.tensor([[3.0, -0.25]])
     embed = waypoint_embedding(point, 8)
     torch.testing.assert_close(embed[0, :4], sine_embedding(point[:, 1:], 4)[0])
     torch.testing.assert_close(embed[0, 4:], sine_embedding(point[:, :1], 4)[0])
-
-
-def test_timestep_embedding_values():
-    """sin / cos of t * exp(-ln(1e4) i / (dim/2 - 1)): frequencies 1, 1e4^(-1/3), 1e4^(-2/3), 1e-4."""
-    embed = timestep_embedding(torch.tensor([0, 10]), 8)
-    freqs = [1.0, 1e4 ** (-1 / 3), 1e4 ** (-2 / 3), 1e-4]
-    expected = torch.tensor([[0.0] * 4 + [1.0] * 4,
-                             [math.sin(10 * f) for f in freqs] + [math.cos(10 * f) for f in freqs]])
-    torch.testing.assert_close(embed, expected)
-    assert embed.dtype == torch.float32
 
 
 @pytest.mark.parametrize("space", ["metric", "normalised"])
@@ -217,7 +196,7 @@ def test_ffn_has_no_residual_unless_asked(residual):
             layer.ffn[-1].bias.zero_()
             layer.ffn_norm.bias.normal_()
         out = planner(*_inputs())
-    logits = out["mode_logits"][:, -1]
+    logits = out.mode_logits[:, -1]
     spread = (logits.max(-1).values - logits.min(-1).values).max()
     assert (spread > 1e-3) == residual
 
@@ -303,14 +282,14 @@ def test_training_is_stochastic_and_seeded_eval_is_reproducible_per_sample():
     inputs = _inputs()
     planner.train()
     first, second = planner(*inputs), planner(*inputs)
-    assert not torch.allclose(first["mode_trajectories"], second["mode_trajectories"])
+    assert not torch.allclose(first.mode_trajectories, second.mode_trajectories)
     planner.eval()
     with torch.no_grad():
         a, b = planner(*inputs), planner(*inputs)
         alone = planner(*(x[1:] if x is not None else None for x in inputs))
-    assert torch.equal(a["trajectory"], b["trajectory"])
+    assert torch.equal(a.trajectory, b.trajectory)
     # Every sample draws the same seeded noise, so its plan does not depend on its batch.
-    torch.testing.assert_close(alone["trajectory"][0], a["trajectory"][1], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(alone.trajectory[0], a.trajectory[1], rtol=1e-5, atol=1e-5)
 
 
 def test_gradients_reach_every_parameter():
@@ -322,7 +301,7 @@ def test_gradients_reach_every_parameter():
                 module.weight.normal_(0.0, 0.1)
     planner.train()
     out = planner(*_inputs(status=True))
-    loss = out["mode_trajectories"].square().mean() + out["mode_logits"].square().mean()
+    loss = out.mode_trajectories.square().mean() + out.mode_logits.square().mean()
     loss.backward()
     missing = [n for n, p in planner.named_parameters() if p.grad is None or p.grad.abs().max() == 0]
     assert missing == []
@@ -334,14 +313,14 @@ def test_batch_one_cpu_eval_and_bf16_autocast():
     ego, agents, bev, tokens, _ = _inputs(batch=1)
     with torch.no_grad():
         out = planner(ego, agents, bev, tokens)
-        assert out["trajectory"].shape == (1, P, 3) and torch.isfinite(out["trajectory"]).all()
+        assert out.trajectory.shape == (1, P, 3) and torch.isfinite(out.trajectory).all()
         with torch.autocast("cpu", torch.bfloat16):
             low = planner(ego, agents, bev, tokens)
-    assert low["trajectory"].dtype == torch.float32 and torch.isfinite(low["mode_trajectories"]).all()
+    assert low.trajectory.dtype == torch.float32 and torch.isfinite(low.mode_trajectories).all()
     planner.train()
     with torch.autocast("cpu", torch.bfloat16):
         low = planner(ego, agents, bev, tokens)
-    assert torch.isfinite(low["mode_trajectories"]).all() and torch.isfinite(low["mode_logits"]).all()
+    assert torch.isfinite(low.mode_trajectories).all() and torch.isfinite(low.mode_logits).all()
 
 
 def test_anchors_travel_in_the_checkpoint():
@@ -357,7 +336,7 @@ def test_status_optional_and_errors():
     planner = _planner().eval()
     ego, agents, bev, tokens, _ = _inputs()
     with torch.no_grad():
-        assert planner(ego, agents, bev, tokens)["trajectory"].shape == (2, P, 3)
+        assert planner(ego, agents, bev, tokens).trajectory.shape == (2, P, 3)
     with_status = _planner(status_dim=8)
     with pytest.raises(ValueError, match="status"):
         with_status(ego, agents, bev, tokens)

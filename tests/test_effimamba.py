@@ -14,21 +14,15 @@ from navsim_gmf.ops.scan import diagonal_scan_ref
 STAGES = [(64, 64), (128, 32), (256, 16), (512, 8)]
 
 
-def _assert_all_grads(module):
-    for name, p in module.named_parameters():
-        assert p.grad is not None, f"{name} received no gradient"
-        assert torch.isfinite(p.grad).all(), f"{name} has a non-finite gradient"
-
-
 @pytest.mark.parametrize("channels,side", STAGES)
-def test_stage_shapes_and_every_parameter_gets_a_gradient(channels, side):
+def test_stage_shapes_and_every_parameter_gets_a_gradient(channels, side, assert_all_grads):
     torch.manual_seed(0)
     block = EfficientMambaBlock(EffiMambaConfig(), channels)
     x = torch.randn(1, channels, side, side)
     out = block(x)
     assert out.shape == x.shape and torch.isfinite(out).all()
     out.square().mean().backward()
-    _assert_all_grads(block)
+    assert_all_grads(block)
 
 
 def test_plain_ssm_has_no_direction_no_decay():
@@ -87,7 +81,7 @@ def test_scan_stays_on_its_sub_lattice_and_reaches_across_it():
     assert delta[last // side, last % side] > 0
 
 
-def test_odd_sizes_bf16_and_batch_one():
+def test_odd_sizes_bf16_and_batch_one(assert_all_grads):
     torch.manual_seed(3)
     block = EfficientMambaBlock(EffiMambaConfig(), 16)
     x = torch.randn(2, 16, 7, 9)
@@ -95,7 +89,7 @@ def test_odd_sizes_bf16_and_batch_one():
         out = block(x)
     assert out.shape == x.shape and torch.isfinite(out.float()).all()
     out.float().sum().backward()
-    _assert_all_grads(block)
+    assert_all_grads(block)
     block.eval()
     with torch.no_grad():
         assert block(x[:1]).shape == (1, 16, 7, 9)

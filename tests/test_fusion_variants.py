@@ -5,16 +5,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from navsim_gmf.model.fusion import (
-    FUSION_VARIANTS,
-    PAPER_ABLATIONS,
-    PAPER_SYSTEM_ROWS,
-    FusionConfig,
-    FusionStage,
-    GMFusionStage,
-    build_fusion_stage,
-    paper_fusion_config,
-)
+from navsim_gmf.model.fusion.base import FusionStage
+from navsim_gmf.model.fusion.gated_fusion import GatedFusionStage
+from navsim_gmf.model.fusion.registry import FUSION_VARIANTS, FusionConfig, build_fusion_stage
+from navsim_gmf.tools.ablations import PAPER_ABLATIONS, PAPER_SYSTEM_ROWS, paper_fusion_config
 from navsim_gmf.model.fusion.cross_attention import CrossAttentionConfig
 from navsim_gmf.model.fusion.hca import HCAConfig
 from navsim_gmf.model.fusion.self_attention import SelfAttentionFusionConfig
@@ -26,13 +20,7 @@ STAGE_BEV_SIDES = (16, 8, 4, 2)
 IMAGE_ASPECT = 4  # the stitched camera image is 4x wider than high, as NAVSIM's 1024 x 256
 
 
-@pytest.fixture(autouse=True, scope="module")
-def single_thread():
-    """One intra-op thread: on the shared 2-core CPU, oversubscribed OpenMP threads are 5-10x slower."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def small_fusion_config(variant: str, **overrides) -> FusionConfig:
@@ -192,7 +180,7 @@ def test_paper_rows_cover_every_variant_and_table3_components():
     }
     for row, (align, blocks, hca) in expected_components.items():
         stage = build_fusion_stage(paper_fusion_config(row), 64, 64, 0)
-        assert isinstance(stage, GMFusionStage)
+        assert isinstance(stage, GatedFusionStage)
         assert (stage.align is not None, stage.bev_blocks is not None, stage.hca is not None) == (align, blocks, hca)
     for row in PAPER_SYSTEM_ROWS.values():
         FusionConfig(**row["fusion"])

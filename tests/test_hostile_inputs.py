@@ -24,12 +24,11 @@ from navsim_gmf.common.atomic import OutputExistsError
 from navsim_gmf.checkpoint import CheckpointError, load_checkpoint, read_state_dict, warm_start
 from navsim_gmf.tools.cli import main as cli_main
 from navsim_gmf.config import resolve_config
-from navsim_gmf.features.builders import FeatureConfig, GMFFeatureBuilder, future_poses_of_scene
+from navsim_gmf.features.builders import future_poses_of_scene
 from navsim_gmf.features.camera import CameraConfig, stitch_front_cameras
 from navsim_gmf.features.pillars import PillarConfig, compute_pillar_features, compute_pillar_features_ref
 from navsim_gmf.features.targets import TargetConfig, agent_targets
 from navsim_gmf.model.planner.anchors import load_anchors, save_anchors, trajectories_from_cache
-from navsim_gmf.tools.presets import preset
 from navsim_gmf.common.safe_pickle import UnsafePickleError
 from navsim_gmf.tools.submission import (
     DEFAULT_NUM_POSES,
@@ -45,10 +44,10 @@ CAMERAS = ("cam_f0", "cam_l0", "cam_l1", "cam_l2", "cam_r0", "cam_r1", "cam_r2",
 
 
 # --- helpers -------------------------------------------------------------------------------------
-def small_agent(**overrides):
-    config = preset("small_cpu")
-    config.update(use_builtin_anchors=True, **overrides)
-    return GMFDriveAgent(config).eval()
+@pytest.fixture
+def small_agent(small_agent_config):
+    """Factory: an evaluation-mode agent of the small config, with dotted overrides."""
+    return lambda **overrides: GMFDriveAgent(small_agent_config(**overrides)).eval()
 
 
 def cloud(num_points=2000, seed=0):
@@ -96,7 +95,7 @@ def test_absurd_lidar_values_are_dropped_or_clipped_and_counted(row, value, capl
         np.testing.assert_allclose(features, compute_pillar_features(points[1:], config), rtol=1e-6, atol=1e-6)
 
 
-def test_non_finite_features_are_refused_by_name():
+def test_non_finite_features_are_refused_by_name(small_agent):
     agent = small_agent()
     features = small_features(agent)
     features["lidar_feature"][0, 3, 5, 5] = math.nan
@@ -111,7 +110,7 @@ def test_non_finite_features_are_refused_by_name():
     assert out["trajectory"].dtype == torch.float32 and torch.isfinite(out["trajectory"]).all()
 
 
-def test_compute_trajectory_falls_back_or_raises_but_never_returns_nan(caplog, monkeypatch):
+def test_compute_trajectory_falls_back_or_raises_but_never_returns_nan(caplog, monkeypatch, small_agent):
     agent = small_agent()
     broken = agent_input(velocity=(4.0, 0.0))
     broken.cameras = [SimpleNamespace(**{name: SimpleNamespace(image=None) for name in CAMERAS})] * 4
@@ -166,7 +165,7 @@ def test_checkpoint_files_that_are_not_checkpoints(tmp_path):
         read_state_dict(text)
 
 
-def test_anchors_in_a_checkpoint_must_be_finite(tmp_path):
+def test_anchors_in_a_checkpoint_must_be_finite(tmp_path, small_agent):
     agent = small_agent()
     state = agent.state_dict()
     state["model.planner.anchors"] = torch.full_like(state["model.planner.anchors"], math.nan)

@@ -184,7 +184,7 @@ def test_one_optimisation_step_reduces_the_loss():
     def loss() -> torch.Tensor:
         torch.manual_seed(123)  # the same diffusion noise and timesteps on both evaluations
         ego, agents, tokens = neck(bev, status)
-        out = planner(ego, agents, bev_up, tokens)
+        out = planner(ego, agents, bev_up, tokens).as_dict()
         out.update(agent_head(agents))
         out.update(bev_head(bev_up))
         return compute_losses(targets, out, LossConfig())[0]

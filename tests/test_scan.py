@@ -587,9 +587,10 @@ def test_triton_backend_refuses_cpu_without_interpreter(monkeypatch):
 
 
 def test_auto_falls_back_to_torch_without_numba(monkeypatch):
-    monkeypatch.setattr(scan_module, "_numba_kernels", lambda: None)
+    # A kernel module that cannot be imported, as on a machine without numba.
+    monkeypatch.setattr(scan_module, "_numba_kernels", scan_module._LazyKernels("navsim_gmf.ops._no_such_kernels"))
     assert resolve_backend(torch.device("cpu"), "auto") == "torch"
-    with pytest.raises(RuntimeError, match="numba"):
+    with pytest.raises(RuntimeError, match="numba.*failed to import.*_no_such_kernels"):
         resolve_backend(torch.device("cpu"), "numba")
     a, u, reference = _case_with_reference("uniform", (2, 100, 3))
     with scan_backend("auto"):

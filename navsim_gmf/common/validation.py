@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import typing
-from typing import Any, Collection, Iterable, Optional
+from typing import Any, Collection, Iterable
 
 _FLOAT_TYPES = (float,)
 
@@ -108,14 +108,6 @@ def require_less(config: Any, low_name: str, high_name: str) -> None:
     low, high = getattr(config, low_name), getattr(config, high_name)
     if not low < high:
         raise ValueError(f"{_label(config, low_name)} ({low!r}) must be < {high_name} ({high!r})")
-
-
-def optional_positive(config: Any, name: str) -> Optional[float]:
-    """An Optional field that, when set, is > 0."""
-    value = getattr(config, name)
-    if value is not None and not value > 0:
-        raise config_error(config, name, "> 0 or None")
-    return value
 
 
 def set_fields(config: Any, *names: str) -> tuple:

@@ -3,8 +3,9 @@
 ``GMFFeatureBuilder`` turns an ``AgentInput`` into the model's inputs (from the current frame, the
 last of the history by default):
 
-- ``camera_feature`` (3, 256, 1024) float32 in [0, 1]: TransFuser's stitched cam_l0 | cam_f0 | cam_r0.
-- ``lidar_feature`` (C, 256, 256) float32: pillar features of the merged LiDAR cloud
+- ``camera_feature`` (3, 256, 1024): TransFuser's stitched cam_l0 | cam_f0 | cam_r0, stored as the
+  uint8 image (default) or as float32 in [0, 1] (TransFuser's layout); ``features.storage``.
+- ``lidar_feature`` (C, 256, 256) float32 (or float16, ``features.storage``): pillar features of the merged LiDAR cloud
   (``features/pillars.py``; C = 14 for GMF-Drive, 8 for the pooled-only ablation, 1 for TransFuser's
   histogram), per-channel normalised unless ``FeatureConfig.normalize_lidar`` is off.
 - ``status_feature`` (8,) float32: driving command (4), velocity (2), acceleration (2).
@@ -27,15 +28,15 @@ from typing import Any, Dict, Optional, Tuple
 import numpy as np
 import torch
 
-from navsim_gmf.features.camera import CameraConfig, camera_images_from_cameras, stitch_front_cameras
+from navsim_gmf.features.camera import CameraConfig, camera_images_from_cameras, stitch_front_cameras_uint8
 from navsim_gmf.features.pillars import (
     PillarConfig,
     compute_pillar_features,
     normalize_pillar_features,
 )
 from navsim_gmf.features.status import status_feature_from_ego_status
+from navsim_gmf.features.storage import StorageConfig, encode_camera, encode_lidar
 from navsim_gmf.features.targets import (
-    POSE_SIZE,
     TargetConfig,
     agent_targets,
     bev_semantic_target,
@@ -49,16 +50,19 @@ from navsim_gmf.navsim_api import (
     build_sensor_config,
 )
 from navsim_gmf.common.validation import reject_non_finite
+from navsim_gmf.geometry import POSE_DIMS
+from navsim_gmf.features.keys import (
+    AGENT_LABELS_KEY,
+    AGENT_STATES_KEY,
+    BEV_SEMANTIC_KEY,
+    CAMERA_FEATURE_KEY,
+    FEATURE_BUILDER_NAME,
+    LIDAR_FEATURE_KEY,
+    STATUS_FEATURE_KEY,
+    TARGET_BUILDER_NAME,
+    TRAJECTORY_KEY,
+)
 
-FEATURE_BUILDER_NAME = "gmf_drive_feature"
-TARGET_BUILDER_NAME = "gmf_drive_target"
-CAMERA_FEATURE_KEY = "camera_feature"
-LIDAR_FEATURE_KEY = "lidar_feature"
-STATUS_FEATURE_KEY = "status_feature"
-TRAJECTORY_KEY = "trajectory"
-AGENT_STATES_KEY = "agent_states"
-AGENT_LABELS_KEY = "agent_labels"
-BEV_SEMANTIC_KEY = "bev_semantic_map"
 # NAVSIM's lidar_pc is (6, N): x, y, z, intensity, ring, lidar_id as rows.
 LIDAR_ROWS = (5, 6)
 NUM_STITCHED_CAMERAS = 3
@@ -72,6 +76,9 @@ class FeatureConfig:
     camera: CameraConfig = field(default_factory=CameraConfig)
     # LiDAR BEV features (default: GMF-Drive's 14-D pillars on NAVSIM's 256 x 256, 0.25 m grid).
     pillars: PillarConfig = field(default_factory=PillarConfig)
+    # The dtypes written to NAVSIM's cache (camera uint8 = lossless, a quarter of float32's bytes);
+    # the network decodes them to float32 (features.storage).
+    storage: StorageConfig = field(default_factory=StorageConfig)
     # Divide each pillar channel by its physical scale (pillars.normalize_pillar_features) so
     # channels land near [-1, 1]; off feeds raw metres / intensities.
     normalize_lidar: bool = True
@@ -161,7 +168,7 @@ class GMFFeatureBuilder(AbstractFeatureBuilder):
         cameras = _frame(agent_input.cameras, index, "cameras")
         left, front, right = camera_images_from_cameras(cameras, config.cameras)
         features = {
-            CAMERA_FEATURE_KEY: torch.from_numpy(stitch_front_cameras(left, front, right, config.camera))
+            CAMERA_FEATURE_KEY: encode_camera(stitch_front_cameras_uint8(left, front, right, config.camera), config.storage)
         }
         if config.use_lidar:
             lidar = _frame(agent_input.lidars, index, "lidars")
@@ -169,8 +176,8 @@ class GMFFeatureBuilder(AbstractFeatureBuilder):
             lidar_feature = compute_pillar_features(points, config.pillars)
             if config.normalize_lidar:
                 lidar_feature = normalize_pillar_features(lidar_feature, config.pillars)
-            features[LIDAR_FEATURE_KEY] = torch.from_numpy(
-                np.ascontiguousarray(lidar_feature, dtype=np.float32)
+            features[LIDAR_FEATURE_KEY] = encode_lidar(
+                torch.from_numpy(np.ascontiguousarray(lidar_feature, dtype=np.float32)), config.storage
             )
         ego_status = _frame(agent_input.ego_statuses, index, "ego_statuses")
         features[STATUS_FEATURE_KEY] = torch.from_numpy(status_feature_from_ego_status(ego_status))
@@ -206,7 +213,7 @@ def future_poses_of_scene(scene: Any, num_poses: int) -> np.ndarray:
             f"(frame {current} of {len(scene.frames)}), {num_poses} are needed"
         )
     poses = np.asarray([frame.ego_status.ego_pose for frame in frames], dtype=np.float64)
-    if poses.shape[1:] != (POSE_SIZE,):
+    if poses.shape[1:] != (POSE_DIMS,):
         raise ValueError(f"ego_status.ego_pose must be (3,), got {poses.shape[1:]}")
     return relative_poses(poses[0], poses[1:])
 

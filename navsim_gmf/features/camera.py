@@ -112,11 +112,27 @@ def stitch_front_cameras(
 ) -> np.ndarray:
     """Crop, stitch left-front-right and resize, as NAVSIM TransFuser's camera feature.
 
+    The parameters and errors are :func:`stitch_front_cameras_uint8`'s; this is its image / 255.
+
+    :return: (3, output_height, output_width) float32 in [0, 1].
+    """
+    image = stitch_front_cameras_uint8(left, front, right, config)
+    return (image.astype(np.float32) / np.float32(UINT8_MAX)).astype(np.float32)
+
+
+def stitch_front_cameras_uint8(
+    left: Optional[np.ndarray],
+    front: Optional[np.ndarray],
+    right: Optional[np.ndarray],
+    config: Optional[CameraConfig] = None,
+) -> np.ndarray:
+    """Crop, stitch left-front-right and resize, as TransFuser does before scaling to [0, 1].
+
     :param left: cam_l0 image, (H, W, 3) uint8.
     :param front: cam_f0 image, (H, W, 3) uint8, same size as the side views.
     :param right: cam_r0 image, (H, W, 3) uint8.
     :param config: output size and crop fractions; default CameraConfig() (1024 x 256).
-    :return: (3, output_height, output_width) float32 in [0, 1].
+    :return: (3, output_height, output_width) uint8.
     :raises ValueError: naming the camera for a missing image (None) or a wrong rank, channel
         count or dtype, or when the three images differ in size.
     """
@@ -141,9 +157,7 @@ def stitch_front_cameras(
         (int(config.output_width), int(config.output_height)),
         interpolation=cv2.INTER_LINEAR,
     )
-    return (np.transpose(resized, (2, 0, 1)).astype(np.float32) / np.float32(UINT8_MAX)).astype(
-        np.float32
-    )
+    return np.ascontiguousarray(np.transpose(resized, (2, 0, 1)))
 
 
 def camera_images_from_cameras(cameras: object, names: Sequence[str] = STITCH_ORDER) -> list:
@@ -164,6 +178,7 @@ __all__ = [
     "CameraConfig",
     "crop_margins",
     "stitch_front_cameras",
+    "stitch_front_cameras_uint8",
     "camera_images_from_cameras",
     "STITCH_ORDER",
 ]

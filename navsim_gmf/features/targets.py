@@ -35,7 +35,7 @@ import numpy as np
 from shapely import affinity
 
 from navsim_gmf.navsim_api import SemanticMapLayer, make_point
-from navsim_gmf.geometry import NAVSIM_GEOMETRY, NAVSIM_RESOLUTION_M, BEVGeometry, fill_unset
+from navsim_gmf.geometry import NAVSIM_GEOMETRY, NAVSIM_RESOLUTION_M, POSE_DIMS, BEVGeometry, fill_unset
 from navsim_gmf.common.validation import reject_non_finite, require_at_least, require_less, require_positive
 
 # Box layout of NAVSIM Annotations.boxes (BoundingBoxIndex): x, y, z, length, width, height, heading.
@@ -60,7 +60,6 @@ def _log_dropped_boxes(num_dropped: int, num_boxes: int, what: str) -> None:
     if num_dropped:
         logger.warning("targets: dropped %d of %d annotation boxes with non-finite x, y, heading, length or "
                        "width from the %s", num_dropped, num_boxes, what)
-POSE_SIZE = 3
 MASK_ON = 255
 HALF = 0.5
 QUARTER_TURN = np.pi / 2.0
@@ -182,7 +181,7 @@ def relative_poses(origin: Any, poses: Any) -> np.ndarray:
     """
     origin = np.asarray(origin, dtype=np.float64)
     poses = np.asarray(poses, dtype=np.float64)
-    if origin.shape != (POSE_SIZE,) or poses.ndim != 2 or poses.shape[1] != POSE_SIZE:
+    if origin.shape != (POSE_DIMS,) or poses.ndim != 2 or poses.shape[1] != POSE_DIMS:
         raise ValueError(
             f"relative_poses: origin must be (3,) and poses (N, 3); got {origin.shape}, {poses.shape}"
         )
@@ -202,7 +201,7 @@ def trajectory_target(future_poses: Any, config: Optional[TargetConfig] = None) 
     """
     config = (config or TargetConfig()).resolved()
     poses = np.asarray(future_poses, dtype=np.float64)
-    expected = (int(config.num_trajectory_poses), POSE_SIZE)
+    expected = (int(config.num_trajectory_poses), POSE_DIMS)
     if poses.shape != expected:
         raise ValueError(f"trajectory_target: future_poses must be {expected}, got {poses.shape}")
     if not np.all(np.isfinite(poses)):
@@ -384,7 +383,7 @@ def bev_semantic_target(
     if map_api is None:
         raise ValueError("bev_semantic_target: map_api is None (the scene has no map)")
     ego_pose = np.asarray(ego_pose_global, dtype=np.float64)
-    if ego_pose.shape != (POSE_SIZE,) or not np.all(np.isfinite(ego_pose)):
+    if ego_pose.shape != (POSE_DIMS,) or not np.all(np.isfinite(ego_pose)):
         raise ValueError(f"bev_semantic_target: ego_pose_global must be finite (3,), got {ego_pose}")
     trig_dtype = _trig_dtype(boxes)
     boxes = _boxes_array(boxes, names)

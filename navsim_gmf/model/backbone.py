@@ -249,16 +249,6 @@ class GMFBackbone(nn.Module):
         self.top_down_conv_coarse = nn.Conv2d(bev, bev, kernel_size=3, padding=1)
         self.top_down_conv_fine = nn.Conv2d(bev, bev, kernel_size=3, padding=1)
 
-    @property
-    def num_image_features(self) -> int:
-        """Channels of `image_feature` (512 for ResNet-34)."""
-        return self.image_stage_channels[-1]
-
-    @property
-    def num_bev_features(self) -> int:
-        """Channels of `bev_feature` (512 for ResNet-34)."""
-        return self.lidar_stage_channels[-1]
-
     @staticmethod
     def _run_group(encoder: nn.Module, names: Sequence[str], x: torch.Tensor) -> torch.Tensor:
         for name in names:

@@ -2,33 +2,35 @@
 
 Input (batched feature dict, as NAVSIM's dataloader or ``compute_trajectory`` builds it):
 ``camera_feature`` (B, 3, Hc, Wc), ``lidar_feature`` (B, C, Hl, Wl), ``status_feature`` (B, 8).
-Output: ``trajectory`` (B, P, 3) plus every mode (``mode_trajectories``, ``mode_logits``,
-``mode_anchors``), ``agent_states`` (B, A, 5), ``agent_labels`` (B, A) logits and
-``bev_semantic_map`` (B, 7, 128, 256) logits.
+Output: a dict under the prediction keys of ``navsim_gmf.model.outputs`` (the plan, every mode, the
+agent boxes and labels, the BEV semantic logits; shapes there).
 """
 
 from __future__ import annotations
 
-from typing import Dict, Mapping
+from typing import TYPE_CHECKING, Dict, Mapping
 
 import torch
 from torch import nn
 
-from navsim_gmf.config import GMFDriveConfig
-from navsim_gmf.features.builders import (
+from navsim_gmf.features.keys import (
     CAMERA_FEATURE_KEY as CAMERA_KEY,
     LIDAR_FEATURE_KEY as LIDAR_KEY,
     STATUS_FEATURE_KEY as STATUS_KEY,
 )
+from navsim_gmf.features.storage import decode_features
 from navsim_gmf.model.backbone import GMFBackbone
 from navsim_gmf.model.heads import AgentHead, BEVSemanticHead, PerceptionNeck
 from navsim_gmf.model.planner.decoder import TruncatedDiffusionPlanner
+
+if TYPE_CHECKING:  # the config composes every component's config: the model only reads it
+    from navsim_gmf.config import GMFDriveConfig
 
 
 class GMFDriveModel(nn.Module):
     """GMF-Drive; ``anchors`` (K, P, 2) in metres become the planner's checkpointed buffer."""
 
-    def __init__(self, config: GMFDriveConfig, anchors: torch.Tensor) -> None:
+    def __init__(self, config: "GMFDriveConfig", anchors: torch.Tensor) -> None:
         super().__init__()
         self.config = config
         self.backbone = GMFBackbone(config.backbone)
@@ -38,10 +40,13 @@ class GMFDriveModel(nn.Module):
         self.planner = TruncatedDiffusionPlanner(config.planner, anchors)
 
     def _check_inputs(self, features: Mapping[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
-        """The three feature tensors, checked (names, shapes, dtype, finiteness) and in the model's dtype."""
+        """The three feature tensors, decoded from their stored dtypes, checked (names, shapes, dtype,
+        finiteness) and in the model's dtype."""
         missing = [key for key in (CAMERA_KEY, LIDAR_KEY, STATUS_KEY) if key not in features]
         if missing:
             raise KeyError(f"features lack {missing} (present: {sorted(features)})")
+        # A cache stores the camera as uint8 and may store LiDAR as float16 (features.storage).
+        features = decode_features(features)
         camera, lidar = features[CAMERA_KEY], features[LIDAR_KEY]
         expected_camera = tuple(self.config.features.camera.output_shape)
         if camera.dim() != 4 or tuple(camera.shape[1:]) != expected_camera:
@@ -81,7 +86,6 @@ class GMFDriveModel(nn.Module):
         predictions: Dict[str, torch.Tensor] = {}
         predictions.update(self.agent_head(neck.agent_queries))
         predictions.update(self.bev_head(backbone.bev_feature_upscale))
-        predictions.update(
-            self.planner(neck.ego_query, neck.agent_queries, backbone.bev_feature_upscale, neck.bev_tokens, status)
-        )
+        plan = self.planner(neck.ego_query, neck.agent_queries, backbone.bev_feature_upscale, neck.bev_tokens, status)
+        predictions.update(plan.as_dict())
         return predictions

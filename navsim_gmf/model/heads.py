@@ -4,11 +4,12 @@ Shapes (B = batch, D = ``d_model``, A = ``num_agents``):
 
 - :class:`PerceptionNeck`: ``bev_feature (B, 512, 8, 8)``, ``status (B, 8)`` ->
   :class:`NeckOutput` ``ego_query (B, 1, D)``, ``agent_queries (B, A, D)``, ``bev_tokens (B, D, 8, 8)``.
-- :class:`AgentHead`: ``agent_queries (B, A, D)`` -> ``{"agent_states": (B, A, 5), "agent_labels": (B, A)}``.
-- :class:`BEVSemanticHead`: ``bev_feature_upscale (B, 64, 64, 64)`` -> ``{"bev_semantic_map": (B, 7, 128, 256)}``.
+- :class:`AgentHead`: ``agent_queries (B, A, D)`` -> agent states (B, A, 5) and labels (B, A).
+- :class:`BEVSemanticHead`: ``bev_feature_upscale (B, 64, 64, 64)`` -> BEV logits (B, 7, 128, 256).
+(Keys and shapes: ``navsim_gmf.model.outputs``.)
 
-Attention softmaxes and layer norms run in float32 under autocast (see :class:`Float32MultiheadAttention`
-and :class:`Float32LayerNorm`).
+Attention softmaxes and layer norms run in float32 under autocast (:class:`Float32MultiheadAttention`,
+``ops.numerics.Float32LayerNorm``).
 """
 
 from __future__ import annotations
@@ -23,6 +24,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from navsim_gmf.geometry import NAVSIM_GEOMETRY, fill_unset
+from navsim_gmf.model.outputs import AGENT_LABELS_KEY, AGENT_STATES_KEY, BEV_SEMANTIC_MAP_KEY
+from navsim_gmf.ops.numerics import Float32LayerNorm, attention_float32
 from navsim_gmf.common.validation import (
     reject_non_finite,
     require_at_least,
@@ -48,23 +51,6 @@ RESNET34_LAST_STAGE_CHANNELS = 512
 # nn.MultiheadAttention stacks the q, k and v input projections into one (3D, D) matrix.
 MHA_STACKED_PROJECTIONS = 3
 CONV3_PADDING = 1
-
-
-def float32_or_wider(tensor: torch.Tensor) -> torch.Tensor:
-    """Cast half precision to float32; keep float32/float64 (so float64 reference tests stay exact)."""
-    return tensor.to(torch.promote_types(tensor.dtype, torch.float32))
-
-
-class Float32LayerNorm(nn.LayerNorm):
-    """LayerNorm computed in float32 and cast back to the input dtype (safe under fp16 autocast)."""
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:  # noqa: D102
-        with torch.autocast(device_type=x.device.type, enabled=False):
-            x32 = float32_or_wider(x)
-            weight = None if self.weight is None else self.weight.to(x32.dtype)
-            bias = None if self.bias is None else self.bias.to(x32.dtype)
-            out = F.layer_norm(x32, self.normalized_shape, weight, bias, self.eps)
-        return out.to(x.dtype)
 
 
 class Float32MultiheadAttention(nn.Module):
@@ -109,12 +95,8 @@ class Float32MultiheadAttention(nn.Module):
         q = self.q_proj(query).view(batch, len_q, self.num_heads, self.head_dim).transpose(1, 2)
         k = self.k_proj(key).view(batch, len_k, self.num_heads, self.head_dim).transpose(1, 2)
         v = self.v_proj(value).view(batch, len_k, self.num_heads, self.head_dim).transpose(1, 2)
-        with torch.autocast(device_type=query.device.type, enabled=False):
-            scores = float32_or_wider(q) @ float32_or_wider(k).transpose(-1, -2) / math.sqrt(self.head_dim)
-            if key_padding_mask is not None:
-                scores = scores.masked_fill(key_padding_mask[:, None, None, :], float("-inf"))
-            weights = self.attention_dropout(torch.softmax(scores, dim=-1))
-            mixed = weights @ float32_or_wider(v)
+        # The explicit path: nn.MultiheadAttention's arithmetic (DiffusionDrive parity).
+        mixed, _ = attention_float32(q, k, v, self.attention_dropout, key_padding_mask, fused=False)
         # nn.MultiheadAttention(batch_first=True) computes the output sequence-first and returns a
         # (B, Lq, D) view of (Lq, B, D) memory. The same layout here makes a following nn.Dropout draw
         # its mask in the same memory order, so seeded training matches DiffusionDrive's mask for mask.
@@ -278,7 +260,7 @@ class AgentHead(nn.Module):
         heading = raw[..., AGENT_HEADING : AGENT_HEADING + 1].tanh() * math.pi
         states = torch.cat([xy, heading, raw[..., AGENT_SIZE]], dim=-1)
         labels = self.mlp_label(agent_queries).squeeze(-1).float()
-        return {"agent_states": states, "agent_labels": labels}
+        return {AGENT_STATES_KEY: states, AGENT_LABELS_KEY: labels}
 
 
 @dataclass
@@ -361,4 +343,4 @@ class BEVSemanticHead(nn.Module):
                 f"bev_feature_upscale must be (B, {self.config.in_channels}, H, W), got {tuple(bev_feature_upscale.shape)}"
             )
         logits = self.classifier(F.relu(self.conv(bev_feature_upscale)))
-        return {"bev_semantic_map": self.align_to_target(logits)}
+        return {BEV_SEMANTIC_MAP_KEY: self.align_to_target(logits)}

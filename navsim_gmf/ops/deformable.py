@@ -29,6 +29,9 @@ import torch.nn.functional as F
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
+from navsim_gmf.geometry import CELL_CENTRE
+from navsim_gmf.ops.numerics import compute_dtype
+
 try:  # Deformable DETR's compiled CUDA extension; optional.
     import MultiScaleDeformableAttention as _MSDA  # type: ignore[import-not-found]
 except ImportError:  # pragma: no cover - depends on the environment
@@ -39,8 +42,6 @@ FAST_PATH_IM2COL_STEP = 64
 # grid_sample's normalised coordinates span [-1, 1] while ours span [0, 1].
 GRID_SCALE = 2.0
 GRID_SHIFT = 1.0
-# Continuous pixel coordinate of a normalised location: loc * size - PIXEL_CENTRE_OFFSET.
-PIXEL_CENTRE_OFFSET = 0.5
 # The four bilinear neighbours as (dx, dy) offsets from the floor corner.
 BILINEAR_CORNERS: Tuple[Tuple[int, int], ...] = ((0, 0), (1, 0), (0, 1), (1, 1))
 
@@ -93,11 +94,6 @@ def _validate(
             f"{sum(h * w for h, w in shapes)}"
         )
     return shapes
-
-
-def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
-    # Half-precision locations resolve only ~1/8 pixel on a 256-wide map: sample in float32 at least.
-    return torch.promote_types(dtype, torch.float32)
 
 
 def _ms_deform_attn_grid_sample(
@@ -202,7 +198,8 @@ def ms_deform_attn(
     """
     shapes = _validate(value, spatial_shapes, sampling_locations, attention_weights)
     out_dtype = value.dtype
-    dtype = _compute_dtype(torch.promote_types(value.dtype, sampling_locations.dtype))
+    # Half-precision locations resolve only ~1/8 pixel on a 256-wide map: sample in float32 at least.
+    dtype = compute_dtype(value, sampling_locations)
     with torch.autocast(device_type=value.device.type, enabled=False):
         value_c = value.to(dtype)
         locations_c = sampling_locations.to(dtype)
@@ -235,8 +232,9 @@ def ms_deform_attn_ref(
     for level, (height, width) in enumerate(shapes):
         level_value = value[:, start : start + height * width].reshape(batch, height, width, heads, head_dim)
         start += height * width
-        pixel_x = sampling_locations[:, :, :, level, :, 0] * width - PIXEL_CENTRE_OFFSET  # (B, Q, M, P)
-        pixel_y = sampling_locations[:, :, :, level, :, 1] * height - PIXEL_CENTRE_OFFSET
+        # Continuous pixel coordinate of a normalised location (module docstring).
+        pixel_x = sampling_locations[:, :, :, level, :, 0] * width - CELL_CENTRE  # (B, Q, M, P)
+        pixel_y = sampling_locations[:, :, :, level, :, 1] * height - CELL_CENTRE
         floor_x = torch.floor(pixel_x)
         floor_y = torch.floor(pixel_y)
         frac_x = pixel_x - floor_x

@@ -34,6 +34,7 @@ shifted gates.
 from __future__ import annotations
 
 import contextlib
+import importlib
 import os
 from dataclasses import dataclass
 from typing import Iterator, Optional, Tuple
@@ -43,6 +44,7 @@ from torch import Tensor
 from torch.autograd.function import once_differentiable
 
 from navsim_gmf.common.validation import reject_non_finite
+from navsim_gmf.ops.numerics import compute_dtype
 
 __all__ = [
     "ScanConfig",
@@ -156,8 +158,7 @@ def _check_inputs(a: Tensor, u: Tensor) -> None:
 def _dtypes(a: Tensor, u: Tensor) -> Tuple[torch.dtype, torch.dtype]:
     """(dtype returned, dtype computed in): float64 stays float64, everything else runs float32."""
     out_dtype = torch.promote_types(a.dtype, u.dtype)
-    compute_dtype = torch.float64 if out_dtype == torch.float64 else torch.float32
-    return out_dtype, compute_dtype
+    return out_dtype, compute_dtype(out_dtype)
 
 
 def _flush_tiny(dtype: torch.dtype) -> float:
@@ -176,8 +177,8 @@ def diagonal_scan_ref(a: Tensor, u: Tensor) -> Tensor:
     the promoted input dtype. No flushing of tiny values.
     """
     _check_inputs(a, u)
-    out_dtype, compute_dtype = _dtypes(a, u)
-    gates, inputs = a.to(compute_dtype), u.to(compute_dtype)
+    out_dtype, compute = _dtypes(a, u)
+    gates, inputs = a.to(compute), u.to(compute)
     if a.shape[1] == 0:
         return inputs.to(out_dtype)
     state = inputs[:, 0]
@@ -311,21 +312,26 @@ def _torch_scan_backward(a: Tensor, h: Tensor, grad_h: Tensor, chunk: int, tiny:
 # Numba backend
 # ---------------------------------------------------------------------------------------------
 
-_NUMBA_MODULE = None
-_NUMBA_ERROR: Optional[BaseException] = None
+class _LazyKernels:
+    """A kernel module imported on first use (numba and triton compile or import slowly, and are
+    optional); remembers why the import failed, for the error of a backend forced by name."""
+
+    def __init__(self, module_name: str) -> None:
+        self.module_name = module_name
+        self.module = None
+        self.error: Optional[BaseException] = None
+
+    def __call__(self):
+        """The module, or None when it cannot be imported."""
+        if self.module is None and self.error is None:
+            try:
+                self.module = importlib.import_module(self.module_name)
+            except Exception as error:  # noqa: BLE001 - any import failure means "not available"
+                self.error = error
+        return self.module
 
 
-def _numba_kernels():
-    """The compiled-kernel module, imported on first use; None when numba is unavailable."""
-    global _NUMBA_MODULE, _NUMBA_ERROR
-    if _NUMBA_MODULE is None and _NUMBA_ERROR is None:
-        try:
-            from navsim_gmf.ops import _scan_numba
-
-            _NUMBA_MODULE = _scan_numba
-        except Exception as error:  # noqa: BLE001 - any import failure means "use torch"
-            _NUMBA_ERROR = error
-    return _NUMBA_MODULE
+_numba_kernels = _LazyKernels("navsim_gmf.ops._scan_numba")
 
 
 def numba_available() -> bool:
@@ -370,21 +376,7 @@ def _numba_scan_backward(a: Tensor, h: Tensor, grad_h: Tensor, tiny: float) -> T
 
 # Triton's CPU interpreter: when set to "1", the triton backend also accepts CPU tensors (tests).
 TRITON_INTERPRET_ENV = "TRITON_INTERPRET"
-_TRITON_MODULE = None
-_TRITON_ERROR: Optional[BaseException] = None
-
-
-def _triton_kernels():
-    """The Triton-kernel module, imported on first use; None when triton is unavailable."""
-    global _TRITON_MODULE, _TRITON_ERROR
-    if _TRITON_MODULE is None and _TRITON_ERROR is None:
-        try:
-            from navsim_gmf.ops import _scan_triton
-
-            _TRITON_MODULE = _scan_triton
-        except Exception as error:  # noqa: BLE001 - any import failure means "not available"
-            _TRITON_ERROR = error
-    return _TRITON_MODULE
+_triton_kernels = _LazyKernels("navsim_gmf.ops._scan_triton")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -406,7 +398,7 @@ def resolve_backend(device: torch.device, backend: Optional[str] = None) -> str:
         if device.type != "cpu":
             raise RuntimeError(f"scan backend 'numba' runs on CPU tensors only, got device {device}")
         if not numba_available():
-            raise RuntimeError(f"scan backend 'numba' requested but numba failed to import: {_NUMBA_ERROR!r}")
+            raise RuntimeError(f"scan backend 'numba' requested but numba failed to import: {_numba_kernels.error!r}")
     if backend == "triton":
         interpreted = os.environ.get(TRITON_INTERPRET_ENV) == "1"
         if device.type != "cuda" and not (interpreted and device.type == "cpu"):
@@ -415,7 +407,7 @@ def resolve_backend(device: torch.device, backend: Optional[str] = None) -> str:
                 f"got device {device}"
             )
         if _triton_kernels() is None:
-            raise RuntimeError(f"scan backend 'triton' requested but triton failed to import: {_TRITON_ERROR!r}")
+            raise RuntimeError(f"scan backend 'triton' requested but triton failed to import: {_triton_kernels.error!r}")
     return backend
 
 
@@ -469,10 +461,10 @@ def diagonal_scan(a: Tensor, u: Tensor) -> Tensor:
     most that much per step. Batch-agnostic: stack independent scans (directions x batch) along B.
     """
     _check_inputs(a, u)
-    out_dtype, compute_dtype = _dtypes(a, u)
+    out_dtype, compute = _dtypes(a, u)
     backend = resolve_backend(a.device)
     if a.shape[1] == 0 or a.numel() == 0:
-        return (a.to(compute_dtype) * 0 + u.to(compute_dtype)).to(out_dtype)
+        return (a.to(compute) * 0 + u.to(compute)).to(out_dtype)
     with torch.autocast(device_type=a.device.type, enabled=False):
-        h = _DiagonalScan.apply(a.to(compute_dtype), u.to(compute_dtype), backend, _CONFIG.chunk_size)
+        h = _DiagonalScan.apply(a.to(compute), u.to(compute), backend, _CONFIG.chunk_size)
     return h.to(out_dtype)

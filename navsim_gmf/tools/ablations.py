@@ -19,7 +19,53 @@ from typing import Any, Dict, Mapping, Optional
 from omegaconf import OmegaConf
 
 from navsim_gmf.config import GMFDriveConfig, resolve_config
-from navsim_gmf.model.fusion.registry import PAPER_ABLATIONS, PAPER_SYSTEM_ROWS
+from navsim_gmf.model.fusion.registry import FusionConfig
+
+# The paper's ablation rows.
+# One named FusionConfig override set per row of the paper's two fusion ablation tables, so that
+# the agent can write one Hydra yaml per row (agent.config.backbone.fusion.<key>=<value>).
+# "fusion_style_*": table "Comparison of different fusion architectures" (tab:model_comparison);
+# "gmf_components_*": table "Ablation study on GM-Fusion internal components"
+# (tab:hierarchical_attention); its first row (no component) is the SA baseline.
+PAPER_ABLATIONS: Dict[str, Dict[str, Any]] = {
+    "fusion_style_sa": {"variant": "sa"},
+    "fusion_style_ca": {"variant": "ca"},
+    "fusion_style_c_effimamba": {"variant": "c_effimamba"},
+    "fusion_style_ca_effimamba": {"variant": "ca_effimamba"},
+    "fusion_style_hca_effimamba": {"variant": "hca_effimamba"},
+    "fusion_style_hca_bevssm": {"variant": "hca_bevssm"},
+    "gmf_components_none": {"variant": "sa"},
+    "gmf_components_hca": {
+        "variant": "gmf", "use_hca": True, "use_channel_attention": False, "use_bev_ssm": False,
+    },
+    "gmf_components_hca_channel_attention": {
+        "variant": "gmf", "use_hca": True, "use_channel_attention": True, "use_bev_ssm": False,
+    },
+    "gmf_components_hca_bev_ssm": {
+        "variant": "gmf", "use_hca": True, "use_channel_attention": False, "use_bev_ssm": True,
+    },
+    "gmf_components_all": {
+        "variant": "gmf", "use_hca": True, "use_channel_attention": True, "use_bev_ssm": True,
+    },
+}
+
+# The system table (tab:sys_comparison) varies the LiDAR input as well: each row names its pillar
+# kind (a label for the agent's pillar config: "histogram" = TransFuser's, "8d", "14d") and the
+# fusion overrides.
+PAPER_SYSTEM_ROWS: Dict[str, Dict[str, Any]] = {
+    "system_baseline": {"pillar": "histogram", "fusion": {"variant": "sa"}},
+    "system_8d_pillar": {"pillar": "8d", "fusion": {"variant": "sa"}},
+    "system_8d_pillar_gmf": {"pillar": "8d", "fusion": {"variant": "gmf"}},
+    "system_14d_pillar_gmf": {"pillar": "14d", "fusion": {"variant": "gmf"}},
+}
+
+
+def paper_fusion_config(row: str, **component_overrides: Any) -> FusionConfig:
+    """The FusionConfig of one PAPER_ABLATIONS row (extra keyword overrides allowed)."""
+    if row not in PAPER_ABLATIONS:
+        raise KeyError(f"unknown ablation row {row!r}; rows: {sorted(PAPER_ABLATIONS)}")
+    return FusionConfig(**{**PAPER_ABLATIONS[row], **component_overrides})
+
 
 BASE_CONFIG_NAME = "gmf_drive"
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs" / "agent"

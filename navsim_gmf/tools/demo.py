@@ -27,8 +27,19 @@ import numpy as np
 import torch
 
 from navsim_gmf.common.atomic import atomic_directory, prepare_output_folder
+from navsim_gmf.tools.tables import markdown_table
 from navsim_gmf.tools.threads import set_threads
 from navsim_gmf.common.validation import reject_non_finite
+from navsim_gmf.geometry import box_corners_xy
+from navsim_gmf.features.keys import (
+    BEV_SEMANTIC_KEY,
+    CAMERA_FEATURE_KEY,
+    FEATURE_KEYS,
+    LIDAR_FEATURE_KEY,
+    STATUS_FEATURE_KEY,
+    TARGET_KEYS,
+    TRAJECTORY_KEY,
+)
 
 EXIT_OK = 0
 VARIANT_GMF, VARIANT_SA = "gmf", "sa"
@@ -37,8 +48,6 @@ CV_NAME, EXPERT_NAME = "constant velocity", "expert (GT, sanity)"
 TRAIN_SPLIT, HELDOUT_SPLIT = "demo_train", "demo_heldout"
 # Held-out logs draw their routes and traffic from another seed stream (the map is shared).
 HELDOUT_SEED_OFFSET = 1_000_003
-FEATURE_KEYS = ("camera_feature", "lidar_feature", "status_feature")
-TARGET_KEYS = ("trajectory", "agent_states", "agent_labels", "bev_semantic_map")
 POSE_INTERVAL_S = 0.5
 L2_HORIZONS_S = (1.0, 2.0, 3.0, 4.0)
 # status_feature = command (4) | velocity (2) | acceleration (2)  (features/status.py)
@@ -247,7 +256,7 @@ def build_samples(data_root: Path, split: str, stride: int, agent_config: Any, w
                "features": {key: torch.stack(values) for key, values in features.items()},
                "targets": {key: torch.stack(values) for key, values in targets.items()}}
     # The BEV classes fit a byte; int64 is restored per batch (4x less cache memory).
-    samples["targets"]["bev_semantic_map"] = samples["targets"]["bev_semantic_map"].to(torch.uint8)
+    samples["targets"][BEV_SEMANTIC_KEY] = samples["targets"][BEV_SEMANTIC_KEY].to(torch.uint8)
     if with_eval:
         samples["eval"] = evaluation
     return samples
@@ -296,7 +305,7 @@ def batch_of(samples: Dict[str, Any], indices: Sequence[int]) -> Tuple[Dict[str,
     index = torch.as_tensor(list(indices), dtype=torch.long)
     features = {key: value[index] for key, value in samples["features"].items()}
     targets = {key: value[index] for key, value in samples["targets"].items()}
-    targets["bev_semantic_map"] = targets["bev_semantic_map"].long()
+    targets[BEV_SEMANTIC_KEY] = targets[BEV_SEMANTIC_KEY].long()
     return features, targets
 
 
@@ -412,10 +421,7 @@ def l2_at_horizons(predicted: np.ndarray, ground_truth: np.ndarray,
 def box_polygon(x: float, y: float, heading: float, length: float, width: float):
     from shapely.geometry import Polygon
 
-    c, s = math.cos(heading), math.sin(heading)
-    half_l, half_w = 0.5 * length, 0.5 * width
-    corners = [(half_l, half_w), (half_l, -half_w), (-half_l, -half_w), (-half_l, half_w)]
-    return Polygon([(x + c * dx - s * dy, y + s * dx + c * dy) for dx, dy in corners])
+    return Polygon(box_corners_xy(x, y, heading, length, width))
 
 
 def ego_polygon(pose: np.ndarray):
@@ -452,17 +458,16 @@ def trajectory_metrics(predicted: np.ndarray, ground_truth: np.ndarray, evaluati
 
 
 @torch.no_grad()
-def predict(agent: Any, samples: Dict[str, Any], batch_size: int) -> Dict[str, np.ndarray]:
+def predict(agent: Any, samples: Dict[str, Any], batch_size: int) -> Any:
+    """The plans of every sample (a ``visualization.PlanArrays``)."""
+    from navsim_gmf.visualization import PlanArrays
+
     agent.eval()
-    outputs: Dict[str, List[np.ndarray]] = {"trajectory": [], "mode_trajectories": [], "mode_logits": [], "mode_anchors": []}
+    parts = []
     for start in range(0, len(samples["tokens"]), batch_size):
         features, _ = batch_of(samples, range(start, min(start + batch_size, len(samples["tokens"]))))
-        predictions = agent.forward(features)
-        outputs["trajectory"].append(predictions["trajectory"].float().numpy())
-        outputs["mode_trajectories"].append(predictions["mode_trajectories"][:, -1].float().numpy())
-        outputs["mode_logits"].append(predictions["mode_logits"][:, -1].float().numpy())
-        outputs["mode_anchors"].append(predictions["mode_anchors"].float().numpy())
-    return {key: np.concatenate(values) for key, values in outputs.items()}
+        parts.append(PlanArrays.from_predictions(agent.forward(features)))
+    return PlanArrays.concatenate(parts)
 
 
 def first_and_last(history: Dict[str, List[float]], name: str) -> Dict[str, float]:
@@ -489,11 +494,8 @@ def held_out_loss(agent: Any, samples: Dict[str, Any], batch_size: int) -> float
 def format_table(rows: Dict[str, Dict[str, float]]) -> str:
     """Markdown table: one row per method, columns L2@1..4 s, L2 avg, collision, off-road."""
     columns = [f"L2@{h:g}s" for h in L2_HORIZONS_S] + ["L2 avg", "collision rate", "off-road rate"]
-    lines = ["| method | " + " | ".join(c + (" [m]" if c.startswith("L2") else "") for c in columns) + " |",
-             "|---|" + "---:|" * len(columns)]
-    for name, metrics in rows.items():
-        lines.append(f"| {name} | " + " | ".join(f"{metrics[c]:.3f}" for c in columns) + " |")
-    return "\n".join(lines)
+    header = ["method"] + [c + (" [m]" if c.startswith("L2") else "") for c in columns]
+    return markdown_table(header, ([name] + [f"{metrics[c]:.3f}" for c in columns] for name, metrics in rows.items()))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -535,7 +537,7 @@ def _run_demo(config: DemoConfig, out: Path, report: Path, final_report: Path) -
     train = concatenate_samples([build_samples(data, split, config.scene_stride, base_config, False, f"features ({split})")
                                  for split in train_splits])
     heldout = build_samples(data, HELDOUT_SPLIT, config.held_out_stride, base_config, True, "features (held-out)")
-    anchors = compute_anchors(train["targets"]["trajectory"].numpy(), num_modes=config.num_modes, seed=config.seed)
+    anchors = compute_anchors(train["targets"][TRAJECTORY_KEY].numpy(), num_modes=config.num_modes, seed=config.seed)
     anchors_path = cache / ANCHORS_FILE  # the training input; copied into the report at the end
     save_anchors(anchors_path, anchors)
     train_cache = cache / "train_samples.pt"
@@ -559,11 +561,11 @@ def _run_demo(config: DemoConfig, out: Path, report: Path, final_report: Path) -
     timings["train_s"] = time.perf_counter() - stage
 
     stage = time.perf_counter()
-    ground_truth = heldout["targets"]["trajectory"].numpy().astype(np.float64)
+    ground_truth = heldout["targets"][TRAJECTORY_KEY].numpy().astype(np.float64)
     num_poses = ground_truth.shape[1]
     rows: Dict[str, Dict[str, float]] = {}
     training: Dict[str, Dict[str, Any]] = {}
-    predictions: Dict[str, Dict[str, np.ndarray]] = {}
+    predictions: Dict[str, Any] = {}
     for variant in config.variants:
         result = results[variant]
         agent = GMFDriveAgent(result["overrides"])
@@ -572,7 +574,7 @@ def _run_demo(config: DemoConfig, out: Path, report: Path, final_report: Path) -
         torch.save(agent.state_dict(), report / checkpoint.name)
         (report / f"{variant}.config.json").write_text(json.dumps(result["overrides"], indent=1))
         predictions[variant] = predict(agent, heldout, config.batch_size)
-        rows[RUN_NAMES[variant]] = trajectory_metrics(predictions[variant]["trajectory"].astype(np.float64), ground_truth,
+        rows[RUN_NAMES[variant]] = trajectory_metrics(predictions[variant].trajectory.astype(np.float64), ground_truth,
                                                       heldout["eval"])
         training[variant] = {
             "steps": result["steps"], "steps_budget": result["steps_budget"], "seconds": result["seconds"],
@@ -585,7 +587,7 @@ def _run_demo(config: DemoConfig, out: Path, report: Path, final_report: Path) -
         }
         for name in sorted(key for key in result["history"] if key.startswith(REG_LOSS_PREFIX)):
             training[variant].update(first_and_last(result["history"], name))
-    constant_velocity = constant_velocity_trajectories(heldout["features"]["status_feature"], num_poses)
+    constant_velocity = constant_velocity_trajectories(heldout["features"][STATUS_FEATURE_KEY], num_poses)
     rows[CV_NAME] = trajectory_metrics(constant_velocity, ground_truth, heldout["eval"])
     rows[EXPERT_NAME] = trajectory_metrics(ground_truth, ground_truth, heldout["eval"])
     timings["evaluate_s"] = time.perf_counter() - stage
@@ -603,25 +605,28 @@ def _run_demo(config: DemoConfig, out: Path, report: Path, final_report: Path) -
     shutil.copyfile(anchors_path, report / ANCHORS_FILE)
     (report / METRICS_JSON).write_text(json.dumps(metrics, indent=1, default=str))
     table = format_table(rows)
-    training_lines = ["| model | steps | steps/s | epochs | train loss first -> last | regression L1 per layer, "
-                      "first -> last | held-out loss |", "|---|---:|---:|---:|---|---|---:|"]
+    training_rows = []
     for variant, info in training.items():
         steps = f"{info['steps']}" + ("" if info["steps"] == info["steps_budget"] else
                                        f" of {info['steps_budget']} (stopped by the time cap)")
         layers = sorted(key[:-len(FIRST_SUFFIX)] for key in info if key.startswith(REG_LOSS_PREFIX) and key.endswith(FIRST_SUFFIX))
         regression = "; ".join(f"{info[name + FIRST_SUFFIX]:.2f} -> {info[name + LAST_SUFFIX]:.2f}" for name in layers)
-        training_lines.append(f"| {RUN_NAMES[variant]} | {steps} | {info['steps_per_s']:.2f} | {info['epochs']:.1f} | "
-                              f"{info['loss_first']:.1f} -> {info['loss_last']:.1f} | {regression} | {info['heldout_loss']:.1f} |")
+        training_rows.append([RUN_NAMES[variant], steps, f"{info['steps_per_s']:.2f}", f"{info['epochs']:.1f}",
+                              f"{info['loss_first']:.1f} -> {info['loss_last']:.1f}", regression,
+                              f"{info['heldout_loss']:.1f}"])
+    training_table = markdown_table(
+        ["model", "steps", "steps/s", "epochs", "train loss first -> last", "regression L1 per layer, first -> last",
+         "held-out loss"], training_rows, right_aligned=[False, True, True, True, False, False, True])
     (report / METRICS_MD).write_text(
         f"# navsim-gmf demo\n\n{len(train['tokens'])} training / {len(heldout['tokens'])} held-out synthetic scenes, "
         f"seed {config.seed}, {config.steps} CPU training steps of batch {config.batch_size} per model.\n\n{table}\n\n"
-        + "\n".join(training_lines) + "\n\n"
+        + training_table + "\n\n"
         + f"Wall time: {timings['total_s']:.0f} s ("
         + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in timings.items() if k != "total_s") + ")\n")
     print()
     print(table)
     print()
-    print("\n".join(training_lines))
+    print(training_table)
     print(f"\n[demo] report in {final_report} ({timings['total_s']:.0f} s)")
     return metrics
 
@@ -639,12 +644,12 @@ def _pictures(config: DemoConfig, heldout: Dict[str, Any], predictions: Dict[str
         features = {key: value[index] for key, value in heldout["features"].items()}
         for variant, prediction in predictions.items():
             written.append(viz.save_sample_figure(
-                report / f"sample{rank}_{variant}.png", features["camera_feature"], features["lidar_feature"],
-                heldout["targets"]["bev_semantic_map"][index].long(), prediction["trajectory"][index],
-                heldout["targets"]["trajectory"][index], prediction["mode_trajectories"][index],
-                prediction["mode_logits"][index], prediction["mode_anchors"][index], heldout["eval"]["cameras"][index],
+                report / f"sample{rank}_{variant}.png", features[CAMERA_FEATURE_KEY], features[LIDAR_FEATURE_KEY],
+                heldout["targets"][BEV_SEMANTIC_KEY][index].long(), prediction.trajectory[index],
+                heldout["targets"][TRAJECTORY_KEY][index], prediction.modes[index],
+                prediction.mode_scores[index], prediction.anchors[index], heldout["eval"]["cameras"][index],
                 agent_config.features.camera, title=f"{RUN_NAMES[variant]}: held-out scene {token}"))
-        written.append(viz.save_pillar_channels(features["lidar_feature"].numpy(), pillars.channel_names,
+        written.append(viz.save_pillar_channels(features[LIDAR_FEATURE_KEY].numpy(), pillars.channel_names,
                                                 report / f"sample{rank}_pillars.png",
                                                 title=f"normalised pillar channels, scene {token}"))
     return written

@@ -25,7 +25,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from navsim_gmf.features.builders import (
+from navsim_gmf.features.keys import (
     AGENT_LABELS_KEY,
     AGENT_STATES_KEY,
     BEV_SEMANTIC_KEY,
@@ -35,6 +35,7 @@ from navsim_gmf.features.builders import (
     TRAJECTORY_KEY,
 )
 from navsim_gmf.features.status import DRIVING_COMMAND_SIZE
+from navsim_gmf.model.outputs import MODE_ANCHORS_KEY, PlannerOutput
 from navsim_gmf.tools.threads import set_threads
 
 NUM_SAMPLES = 8
@@ -243,7 +244,7 @@ def memorise(
     for _ in range(steps):
         predictions = agent(features)
         if break_planner == "shuffled_anchors":
-            predictions = dict(predictions, mode_anchors=predictions["mode_anchors"][:, permutation])
+            predictions = {**predictions, MODE_ANCHORS_KEY: predictions[MODE_ANCHORS_KEY][:, permutation]}
         loss = agent.compute_loss(features, targets, predictions)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
@@ -258,9 +259,8 @@ def memorise(
         with torch.no_grad():
             for eval_seed in eval_seeds:
                 diffusion.config.inference_noise_seed = int(eval_seed)
-                out = agent(features)
-                per_seed.append(plan_errors(out["trajectory"], out["mode_trajectories"][:, -1],
-                                            targets[TRAJECTORY_KEY], anchors))
+                plan = PlannerOutput.from_predictions(agent(features))
+                per_seed.append(plan_errors(plan.trajectory, plan.last_layer_modes, targets[TRAJECTORY_KEY], anchors))
     finally:
         diffusion.config.inference_noise_seed = original_seed
     mean = {key: float(np.mean([errors[key] for errors in per_seed])) for key in per_seed[0]}

@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
 from navsim_gmf.tools.presets import preset
+from navsim_gmf.tools.tables import markdown_table
 from navsim_gmf.common.validation import reject_non_finite
 
 EXIT_OK, EXIT_FAILED = 0, 1
@@ -315,14 +316,11 @@ def read_score_csv(path: Path) -> Dict[str, object]:
 
 
 def format_table(results: Dict[str, Dict[str, object]]) -> str:
+    """Markdown table: one row per agent, its valid scenes and the average of every PDM metric."""
     metrics = list(next(iter(results.values()))["average"])
-    short = {name: name.replace("_", " ")[:12] for name in metrics}
-    header = f"{'agent':<26}{'valid':>8}" + "".join(f"{short[name]:>14}" for name in metrics)
-    lines = [header, "-" * len(header)]
-    for agent, result in results.items():
-        valid = f"{result['num_valid']}/{result['num_scenes']}"
-        lines.append(f"{agent:<26}{valid:>8}" + "".join(f"{result['average'][name]:>14.4f}" for name in metrics))
-    return "\n".join(lines)
+    rows = ([agent, f"{result['num_valid']}/{result['num_scenes']}"]
+            + [f"{result['average'][name]:.4f}" for name in metrics] for agent, result in results.items())
+    return markdown_table(["agent", "valid"] + [name.replace("_", " ") for name in metrics], rows)
 
 
 def validate_submission_file(step: Step, env: Dict[str, str], paths: SmokePaths, timeout_s: int,

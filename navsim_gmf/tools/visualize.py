@@ -7,9 +7,9 @@ import json
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
-import numpy as np
 
-from navsim_gmf.visualization import PinholeCamera, to_numpy, save_pillar_channels, save_sample_figure
+from navsim_gmf.features.keys import BEV_SEMANTIC_KEY, CAMERA_FEATURE_KEY, LIDAR_FEATURE_KEY, TRAJECTORY_KEY
+from navsim_gmf.visualization import PinholeCamera, PlanArrays, save_pillar_channels, save_sample_figure, to_numpy
 
 # --------------------------------------------------------------------------------------------------
 # One sample of a NAVSIM-format split, with or without a trained agent
@@ -19,8 +19,8 @@ CONFIG_SUFFIX = ".config.json"
 EXIT_OK = 0
 
 
-def predictions_for_sample(agent: Any, features: Dict[str, Any]) -> Dict[str, np.ndarray]:
-    """Run ``agent.forward`` on one unbatched feature dict: chosen trajectory, last-layer modes, logits, anchors."""
+def predictions_for_sample(agent: Any, features: Dict[str, Any]) -> PlanArrays:
+    """Run ``agent.forward`` on one unbatched feature dict: the plan of that sample (no batch axis)."""
     import torch
 
     was_training = agent.training
@@ -31,12 +31,7 @@ def predictions_for_sample(agent: Any, features: Dict[str, Any]) -> Dict[str, np
             output = agent.forward(batch)
     finally:
         agent.train(was_training)
-    result = {"trajectory": to_numpy(output["trajectory"][0])}
-    if "mode_trajectories" in output:
-        result["modes"] = to_numpy(output["mode_trajectories"][0, -1])
-        result["mode_scores"] = to_numpy(output["mode_logits"][0, -1])
-        result["anchors"] = to_numpy(output["mode_anchors"][0])
-    return result
+    return PlanArrays(*(array[0] for array in PlanArrays.from_predictions(output)))
 
 
 def visualize_scene(scene: Any, agent: Any, out: Path, with_predictions: bool = True) -> List[Path]:
@@ -54,10 +49,8 @@ def visualize_scene(scene: Any, agent: Any, out: Path, with_predictions: bool = 
     for builder in agent.get_target_builders():
         targets.update(builder.compute_targets(scene))
     config = agent.config
-    predicted: Dict[str, Optional[np.ndarray]] = {}
-    if with_predictions:
-        predicted = predictions_for_sample(agent, features)
-    anchors = predicted.get("anchors")
+    predicted: Optional[PlanArrays] = predictions_for_sample(agent, features) if with_predictions else None
+    anchors = None if predicted is None else predicted.anchors
     if anchors is None and getattr(agent, "anchors_source", "placeholder") != "placeholder":
         anchors = to_numpy(agent.model.planner.anchors)
     current = scene.frames[int(scene.scene_metadata.num_history_frames) - 1]
@@ -66,11 +59,11 @@ def visualize_scene(scene: Any, agent: Any, out: Path, with_predictions: bool = 
     out = Path(out)
     token = getattr(scene.scene_metadata, "initial_token", "")
     paths = [save_sample_figure(
-        out, features["camera_feature"], features.get("lidar_feature"), targets.get("bev_semantic_map"),
-        predicted.get("trajectory"), targets.get("trajectory"), predicted.get("modes"), predicted.get("mode_scores"),
-        anchors, cameras, config.features.camera, title=f"scene {token}")]
-    if "lidar_feature" in features:
-        paths.append(save_pillar_channels(to_numpy(features["lidar_feature"]), config.features.pillars.channel_names,
+        out, features[CAMERA_FEATURE_KEY], features.get(LIDAR_FEATURE_KEY), targets.get(BEV_SEMANTIC_KEY),
+        None if predicted is None else predicted.trajectory, targets.get(TRAJECTORY_KEY),
+        None if predicted is None else predicted.modes, None if predicted is None else predicted.mode_scores, anchors, cameras, config.features.camera, title=f"scene {token}")]
+    if LIDAR_FEATURE_KEY in features:
+        paths.append(save_pillar_channels(to_numpy(features[LIDAR_FEATURE_KEY]), config.features.pillars.channel_names,
                                           out.with_name(out.stem + PILLARS_SUFFIX + out.suffix),
                                           title=f"pillar channels, scene {token}"))
     return paths

@@ -41,6 +41,10 @@ config:
       z_scale: 8.0
       dz_scale: 2.0
       backend: auto
+    storage:
+      camera: webp
+      lidar: float16
+      sparse_lidar: true
     normalize_lidar: true
     cameras:
     - cam_l0

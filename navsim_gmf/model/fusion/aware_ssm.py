@@ -29,6 +29,7 @@ from torch import nn
 
 from navsim_gmf.ops.scan import diagonal_scan, diagonal_scan_ref
 from navsim_gmf.common.validation import reject_non_finite
+from navsim_gmf.ops.numerics import LAYER_NORM_EPS, Float32LayerNorm, compute_dtype
 
 PATTERN_RASTER = 0
 PATTERN_ZIGZAG = 1
@@ -36,7 +37,6 @@ NUM_PATTERNS = 2
 # (forward, lateral, backward) components of A.
 NUM_DIRECTIONS = 3
 NUM_INPUT_PROJECTIONS = 3  # Delta, B, C
-LAYER_NORM_EPS = 1e-5
 
 
 @dataclass
@@ -121,7 +121,7 @@ class AwareSSM(nn.Module):
             self.in_proj.weight[:d].mul_(config.delta_init_gain)
             self.in_proj.bias[:d].zero_()
         self.out_proj = nn.Linear(d, channels)
-        self.out_norm = nn.LayerNorm(d, eps=LAYER_NORM_EPS) if config.output_norm else None
+        self.out_norm = Float32LayerNorm(d, eps=LAYER_NORM_EPS) if config.output_norm else None
 
         memory = torch.logspace(
             math.log10(config.init_memory_min), math.log10(config.init_memory_max), d, dtype=torch.float64
@@ -187,7 +187,7 @@ class AwareSSM(nn.Module):
         """
         self._check(x_stack, distance, pattern_indices)
         num_patterns, batch, length, _ = x_stack.shape
-        compute = torch.float64 if x_stack.dtype == torch.float64 else torch.float32
+        compute = compute_dtype(x_stack)
         if self.config.distance_decay:
             decay = self.decay_factor(distance.to(device=x_stack.device, dtype=compute))
             x_stack = (x_stack.to(compute) * decay[:, None, :, None]).to(x_stack.dtype)
@@ -199,15 +199,7 @@ class AwareSSM(nn.Module):
         shape = (num_patterns * batch, length, self.d_state)
         state = diagonal_scan(gate.reshape(shape), drive.reshape(shape)).to(compute)
         if self.out_norm is not None:
-            # Normalisations stay in float32 even where autocast would lower them.
-            with torch.autocast(device_type=state.device.type, enabled=False):
-                state = F.layer_norm(
-                    state,
-                    (self.d_state,),
-                    self.out_norm.weight.to(compute),
-                    self.out_norm.bias.to(compute),
-                    LAYER_NORM_EPS,
-                )
+            state = self.out_norm(state)
         out = self.out_proj(state.to(x_stack.dtype))
         return out.reshape(num_patterns, batch, length, self.channels)
 

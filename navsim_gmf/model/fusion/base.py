@@ -1,21 +1,42 @@
-"""The contract every fusion stage of the backbone obeys.
+"""The contract every fusion stage of the backbone obeys, and what a variant's factory is given.
 
 The backbone runs the camera and LiDAR encoders stage by stage and, after each of the four stages,
 hands both feature maps to one `FusionStage`, which exchanges information between the branches and
 returns both maps with their shapes unchanged. Which stage is used (TransFuser's GPT, cross-attention,
-GM-Fusion, ...) is chosen by `navsim_gmf.model.fusion.registry.build_fusion_stage`.
+GM-Fusion, ...) is chosen by name through `navsim_gmf.model.fusion.registry`: a variant's factory
+takes a :class:`StageSpec` and returns a `FusionStage` (docs/contributing.md, "Adding a fusion
+variant").
 """
 
 from __future__ import annotations
 
 import abc
-from typing import Sequence, Tuple
+from dataclasses import dataclass
+from typing import Any, Sequence, Tuple
 
 import torch
 from torch import nn
 
 # Image and BEV maps are (B, C, H, W).
 FEATURE_MAP_NDIM = 4
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """Everything a variant's factory needs to build the stage after one encoder stage."""
+
+    # The whole FusionConfig: a variant reads its components' configs from it.
+    config: Any
+    # Channels of the camera and LiDAR maps at this stage (64 / 128 / 256 / 512 for ResNet-34).
+    image_channels: int
+    lidar_channels: int
+    # 0-based encoder stage.
+    stage_index: int
+    # Camera channels of stages 0..stage_index (the last one = image_channels), for multi-level reads.
+    pyramid_channels: Tuple[int, ...]
+    # False when nothing reads this stage's camera output (the backbone's last stage by default):
+    # create no parameters that only feed it, so every parameter gets a gradient under DDP.
+    image_output_used: bool = True
 
 
 class FusionStage(nn.Module, abc.ABC):

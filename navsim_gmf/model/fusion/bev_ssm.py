@@ -36,6 +36,7 @@ from navsim_gmf.model.fusion.scan_orders import (
     zigzag_order,
 )
 from navsim_gmf.common.validation import reject_non_finite
+from navsim_gmf.ops.numerics import ChannelLayerNorm, compute_dtype
 
 PATH_IDENTITY = "identity"
 PATH_RASTER = "raster"
@@ -44,7 +45,6 @@ PATH_MULTISCALE = "multiscale"
 ALL_PATHS: Tuple[str, ...] = (PATH_IDENTITY, PATH_RASTER, PATH_ZIGZAG, PATH_MULTISCALE)
 SCAN_PATHS: Tuple[str, ...] = (PATH_RASTER, PATH_ZIGZAG)
 SCAN_PATTERN_OF_PATH: Dict[str, int] = {PATH_RASTER: PATTERN_RASTER, PATH_ZIGZAG: PATTERN_ZIGZAG}
-CHANNEL_NORM_EPS = 1e-5
 
 
 @dataclass
@@ -94,26 +94,6 @@ class BEVSSMConfig:
             raise ValueError(f"BEVSSMConfig.fusion_reduction must be >= 1, got {self.fusion_reduction}")
         if self.fusion_min_hidden < 1:
             raise ValueError(f"BEVSSMConfig.fusion_min_hidden must be >= 1, got {self.fusion_min_hidden}")
-
-
-class ChannelLayerNorm(nn.Module):
-    """LayerNorm over channels at every cell of a ``(B, C, H, W)`` map, computed in float32."""
-
-    def __init__(self, channels: int) -> None:
-        super().__init__()
-        self.norm = nn.LayerNorm(channels, eps=CHANNEL_NORM_EPS)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        compute = torch.float64 if x.dtype == torch.float64 else torch.float32
-        with torch.autocast(device_type=x.device.type, enabled=False):
-            y = F.layer_norm(
-                x.to(compute).permute(0, 2, 3, 1),
-                self.norm.normalized_shape,
-                self.norm.weight.to(compute),
-                self.norm.bias.to(compute),
-                self.norm.eps,
-            )
-        return y.permute(0, 3, 1, 2).to(x.dtype)
 
 
 class DepthwiseConv2d(nn.Conv2d):
@@ -183,7 +163,7 @@ class AdaptiveFeatureFusion(nn.Module):
     def forward(self, paths: List[torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:
         """``paths``: P maps ``(B, C, H, W)`` -> (fused ``(B, C, H, W)``, weights ``(B, P)`` float32)."""
         reference = paths[0]
-        compute = torch.float64 if reference.dtype == torch.float64 else torch.float32
+        compute = compute_dtype(reference)
         if self.mlp is None:
             weights = torch.ones(reference.shape[0], 1, dtype=compute, device=reference.device)
             return reference, weights

@@ -15,6 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from navsim_gmf.common.validation import reject_non_finite
+from navsim_gmf.ops.numerics import compute_dtype
 
 GATE_FORMS = ("centred", "residual", "plain")
 # The centred gate 2 * sigmoid(z) equals 1 at z = 0: identity at initialisation.
@@ -88,7 +89,7 @@ class ChannelAttentionAlign(nn.Module):
         _check_map("lidar", lidar, self.lidar_channels)
         if image.shape[0] != lidar.shape[0]:
             raise ValueError(f"batch sizes differ: image {image.shape[0]}, lidar {lidar.shape[0]}")
-        dtype = torch.promote_types(image.dtype, torch.float32)
+        dtype = compute_dtype(image)
         # Means accumulate in float32: a 64 x 256 map summed in half precision loses the descriptor.
         descriptor = torch.cat((image.to(dtype).mean(dim=(2, 3)), lidar.to(dtype).mean(dim=(2, 3))), dim=1)
         logits = self.excite(self.activation(self.squeeze(descriptor)))

@@ -22,7 +22,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from navsim_gmf.model.fusion.aware_ssm import PATTERN_RASTER, AwareSSM, AwareSSMConfig
-from navsim_gmf.model.fusion.bev_ssm import ChannelLayerNorm, depthwise_conv
+from navsim_gmf.model.fusion.bev_ssm import depthwise_conv
+from navsim_gmf.ops.numerics import ChannelLayerNorm
 from navsim_gmf.model.fusion.scan_orders import (
     ATROUS_STRIDE,
     LINE_AXES,

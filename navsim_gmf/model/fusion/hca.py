@@ -21,9 +21,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from navsim_gmf.model.fusion.cross_attention import layer_norm_float32
+from navsim_gmf.ops.numerics import Float32LayerNorm, compute_dtype
 from navsim_gmf.ops.deformable import GRID_SCALE, GRID_SHIFT, flatten_levels, ms_deform_attn
-from navsim_gmf.geometry import NAVSIM_EXTENT_M, NAVSIM_GEOMETRY, fill_unset
+from navsim_gmf.geometry import CELL_CENTRE, NAVSIM_EXTENT_M, NAVSIM_GEOMETRY, fill_unset
 from navsim_gmf.common.validation import reject_non_finite, set_fields
 
 REFERENCE_PRIORS = ("bearing", "learned")
@@ -35,8 +35,6 @@ AUTO_AFTER_MARGIN = 2.0
 IMAGE_CENTRE = 0.5
 # Prior reference points are kept this far inside (0, 1) so that their logit is finite.
 PRIOR_LOGIT_EPS = 1e-3
-# Cell centres sit half a cell from the grid border.
-CELL_CENTRE = 0.5
 # Std of the learned level embedding (Deformable DETR initialises it as a standard normal; the
 # embedding is added to unit-scale projected values here, so it is kept small).
 LEVEL_EMBED_INIT_STD = 0.02
@@ -163,7 +161,7 @@ def sample_then_project(
     batch, channels, height, width = level.shape
     _, queries, heads, points, _ = locations.shape
     embed_dim = projection.out_channels
-    dtype = torch.promote_types(torch.promote_types(level.dtype, locations.dtype), torch.float32)
+    dtype = compute_dtype(level, locations)
     with torch.autocast(device_type=level.device.type, enabled=False):
         grid = (locations.to(dtype) * GRID_SCALE - GRID_SHIFT).reshape(batch, queries * heads, points, 2)
         flat_weights = weights.to(dtype).reshape(batch, 1, queries * heads, points)
@@ -215,7 +213,7 @@ class HierarchicalDeformableCrossAttention(nn.Module):
         self.reference = nn.Linear(query_channels, 2)
         self.out_proj = nn.Linear(embed_dim, query_channels)
         self.dropout = nn.Dropout(config.dropout)
-        self.norm = nn.LayerNorm(query_channels)
+        self.norm = Float32LayerNorm(query_channels)
         self._reset_parameters()
 
     def _reset_parameters(self) -> None:
@@ -310,7 +308,7 @@ class HierarchicalDeformableCrossAttention(nn.Module):
 
         used = list(image_levels)[-levels:]
         # Geometry and softmax in float32 (float64 stays float64) whatever the autocast state.
-        dtype = torch.promote_types(query.dtype, torch.float32)
+        dtype = compute_dtype(query)
         spatial_shapes = torch.tensor([level.shape[-2:] for level in used], dtype=torch.long)
         level_sizes = spatial_shapes.to(device=query.device, dtype=dtype).flip(-1)  # (L, 2) = (W, H)
 
@@ -351,7 +349,7 @@ class HierarchicalDeformableCrossAttention(nn.Module):
             attended = level_attended if attended is None else attended + level_attended
         assert attended is not None  # at least one level is used
         update = self.dropout(self.out_proj(attended))
-        out = layer_norm_float32(self.norm, query_tokens + update.to(query_tokens.dtype))
+        out = self.norm(query_tokens + update.to(query_tokens.dtype))
         out = out.transpose(1, 2).reshape(batch, channels, height, width)
         if return_sampling:
             return out, locations, weights

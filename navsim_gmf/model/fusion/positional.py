@@ -30,8 +30,9 @@ from typing import Dict, Optional, Tuple
 import torch
 from torch import nn
 
-from navsim_gmf.geometry import NAVSIM_EXTENT_M, NAVSIM_GEOMETRY, fill_unset
+from navsim_gmf.geometry import CELL_CENTRE, NAVSIM_EXTENT_M, NAVSIM_GEOMETRY, fill_unset
 from navsim_gmf.common.validation import reject_non_finite, set_fields
+from navsim_gmf.ops.numerics import compute_dtype
 
 # Each frequency group holds (distance sin, angle sin, distance cos, angle cos).
 CHANNELS_PER_FREQUENCY = 4
@@ -40,8 +41,6 @@ ANGLE_SIN_OFFSET = 1
 DISTANCE_COS_OFFSET = 2
 ANGLE_COS_OFFSET = 3
 TWO_PI = 2.0 * math.pi
-# Half a cell: centres sit half a cell in from each edge.
-CELL_CENTRE_OFFSET = 0.5
 # floor(v + 1/2): round half up, spelled out so the harmonics never depend on banker's rounding.
 ROUND_HALF_UP = 0.5
 
@@ -112,8 +111,8 @@ def cell_centres(
         raise ValueError(f"grid must be at least 1x1, got {height}x{width}")
     x_cell = (x_range[1] - x_range[0]) / height
     y_cell = (y_range[1] - y_range[0]) / width
-    x_rows = x_range[0] + (torch.arange(height, dtype=torch.float64) + CELL_CENTRE_OFFSET) * x_cell
-    y_cols = y_range[0] + (torch.arange(width, dtype=torch.float64) + CELL_CENTRE_OFFSET) * y_cell
+    x_rows = x_range[0] + (torch.arange(height, dtype=torch.float64) + CELL_CENTRE) * x_cell
+    y_cols = y_range[0] + (torch.arange(width, dtype=torch.float64) + CELL_CENTRE) * y_cell
     x, y = torch.meshgrid(x_rows, y_cols, indexing="ij")
     return x, y
 
@@ -267,7 +266,7 @@ class BEVPolarPositionalEncoding(nn.Module):
         pe = self.encoding(x.shape[2], x.shape[3], x.device)[None]
         projected = self.pe_projection(pe.to(self.pe_projection.weight.dtype))
         logits = self.gate_from_features(x) + self.gate_from_encoding(projected)
-        compute = torch.float64 if x.dtype == torch.float64 else torch.float32
+        compute = compute_dtype(x)
         gate = torch.sigmoid(logits.to(compute))
         out = (x.to(compute) + gate * projected.to(compute)).to(x.dtype)
         if return_gate:

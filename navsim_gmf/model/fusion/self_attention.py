@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from navsim_gmf.model.fusion.cross_attention import layer_norm_float32, multi_head_attention
+from navsim_gmf.ops.numerics import Float32LayerNorm, multi_head_attention
 from navsim_gmf.geometry import NAVSIM_GEOMETRY, RESNET_OUTPUT_STRIDE, fill_unset
 from navsim_gmf.common.validation import reject_non_finite, require_at_least, set_fields
 
@@ -103,8 +103,8 @@ class _GPTBlock(nn.Module):
 
     def __init__(self, width: int, config: SelfAttentionFusionConfig) -> None:
         super().__init__()
-        self.norm_attention = nn.LayerNorm(width)
-        self.norm_mlp = nn.LayerNorm(width)
+        self.norm_attention = Float32LayerNorm(width)
+        self.norm_mlp = Float32LayerNorm(width)
         self.attention = _SelfAttentionLayer(
             width, config.num_heads, config.attention_dropout, config.residual_dropout
         )
@@ -117,10 +117,10 @@ class _GPTBlock(nn.Module):
         )
 
     def forward(self, x: Tensor, return_weights: bool = False) -> Union[Tensor, Tuple[Tensor, Tensor]]:
-        result = self.attention(layer_norm_float32(self.norm_attention, x), return_weights=return_weights)
+        result = self.attention(self.norm_attention(x), return_weights=return_weights)
         attended, weights = result if return_weights else (result, None)
         x = x + attended
-        x = x + self.mlp(layer_norm_float32(self.norm_mlp, x))
+        x = x + self.mlp(self.norm_mlp(x))
         return (x, weights) if return_weights else x
 
 
@@ -163,7 +163,7 @@ class SelfAttentionFusion(nn.Module):
         self.position = nn.Parameter(torch.zeros(1, self.image_tokens + self.lidar_tokens, width))
         self.embedding_dropout = nn.Dropout(config.embedding_dropout)
         self.blocks = nn.ModuleList(_GPTBlock(width, config) for _ in range(config.num_layers))
-        self.final_norm = nn.LayerNorm(width)
+        self.final_norm = Float32LayerNorm(width)
         self._reset_parameters()
 
     def _reset_parameters(self) -> None:
@@ -212,7 +212,7 @@ class SelfAttentionFusion(nn.Module):
                 all_weights.append(weights)
             else:
                 x = block(x)
-        x = layer_norm_float32(self.final_norm, x)
+        x = self.final_norm(x)
         image_fused = x[:, : self.image_tokens].transpose(1, 2).reshape(
             batch, self.width, cfg.image_token_height, cfg.image_token_width
         )

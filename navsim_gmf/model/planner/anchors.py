@@ -19,6 +19,8 @@ import numpy as np
 
 from navsim_gmf.common.atomic import atomic_path
 from navsim_gmf.common.safe_pickle import UnsafePickleError, safe_load
+from navsim_gmf.features.keys import TARGET_BUILDER_NAME, TRAJECTORY_KEY
+from navsim_gmf.geometry import XY_DIMS
 
 # Waypoints per trajectory and their spacing: NAVSIM's default 4 s horizon at 2 Hz.
 DEFAULT_NUM_POSES = 8
@@ -28,10 +30,8 @@ DEFAULT_NUM_MODES = 20
 DEFAULT_KMEANS_ITERS = 100
 # Lloyd iterations stop once no centre moves more than this (metres in the flattened 16-D space).
 KMEANS_TOLERANCE_M = 1e-6
-XY_DIMS = 2
-# Name of the target builder whose cached dict holds the "trajectory" target.
-DEFAULT_TARGET_NAME = "gmf_drive_target"
-TRAJECTORY_KEY = "trajectory"
+# The target builder whose cached dict holds the trajectory target.
+DEFAULT_TARGET_NAME = TARGET_BUILDER_NAME
 CACHE_SUFFIX = ".gz"
 
 PathLike = Union[str, os.PathLike]

@@ -3,12 +3,10 @@
 Shapes: B batch, K modes (anchors), P waypoints, D ``d_model``, A agent queries, E ego tokens.
 
 ``TruncatedDiffusionPlanner.forward(ego_query (B, 1, D), agent_queries (B, A, D),
-bev_map (B, C_bev, H, W), bev_tokens (B, D, h, w), status (B, S) or None)`` returns
-
-- ``"trajectory"`` (B, P, 3): x, y (m), heading (rad) of the highest-scoring mode of the last layer;
-- ``"mode_trajectories"`` (B, L, K, P, 3): every layer's every mode;
-- ``"mode_logits"`` (B, L, K): classification logits;
-- ``"mode_anchors"`` (B, K, P, 2): the anchors (m), which the loss needs to pick the positive mode.
+bev_map (B, C_bev, H, W), bev_tokens (B, D, h, w), status (B, S) or None)`` returns a
+:class:`~navsim_gmf.model.outputs.PlannerOutput`: the plan (B, P, 3) (the highest-scoring mode of
+the last layer), every layer's every mode (B, L, K, P, 3), their logits (B, L, K) and the anchors
+(B, K, P, 2) the loss needs to pick the positive mode.
 
 In training mode the anchors are noised at one t in [0, T_trunc) per sample and decoded once; in
 eval mode they are noised at a small t and denoised by a few DDIM steps. Targets are never needed.
@@ -35,16 +33,17 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from navsim_gmf.geometry import NAVSIM_GEOMETRY, fill_unset
-from navsim_gmf.model.heads import (
-    FPN_BEV_CHANNELS,
-    TRANSFUSER_D_MODEL,
-    Float32LayerNorm,
-    Float32MultiheadAttention,
-    clones,
-    float32_or_wider,
-)
+from navsim_gmf.geometry import NAVSIM_GEOMETRY, POSE_DIMS, XY_DIMS, fill_unset
+from navsim_gmf.model.heads import FPN_BEV_CHANNELS, TRANSFUSER_D_MODEL, Float32MultiheadAttention, clones
+from navsim_gmf.model.outputs import PlannerOutput
 from navsim_gmf.model.planner.diffusion import DiffusionConfig, TruncatedDiffusion
+from navsim_gmf.ops.numerics import (
+    SIN_COS,
+    Float32LayerNorm,
+    float32_or_wider,
+    sine_embedding,
+    timestep_embedding,
+)
 from navsim_gmf.common.validation import (
     config_error,
     reject_non_finite,
@@ -57,14 +56,8 @@ from navsim_gmf.common.validation import (
     set_fields,
 )
 
-XY_DIMS = 2
-POSE_DIMS = 3  # x, y, heading
-# Sine embeddings: frequency base (as Transformer / DETR) and the phase scale applied to the
-# coordinates, so the finest period is 1 unit (1 m for metric waypoints).
-SINE_TEMPERATURE = 10000.0
-SINE_SCALE = 2.0 * math.pi
-# Half the channels of a sinusoidal embedding are sines, half cosines.
-SIN_COS = 2
+# FiLM predicts a scale and a shift per channel.
+FILM_PARTS = 2
 # The timestep embedding's frequency step divides by (dim / 2 - 1).
 MIN_TIMESTEP_EMBED_DIM = 4
 WAYPOINT_EMBED_SPACES = ("metric", "normalised")
@@ -173,38 +166,10 @@ class PlannerConfig:
 # ----------------------------------------------------------------------------------------------
 # Embeddings
 # ----------------------------------------------------------------------------------------------
-def sine_embedding(coords: torch.Tensor, channels_per_coord: int) -> torch.Tensor:
-    """(..., C) coordinates -> (..., C * channels_per_coord) float32 sine/cosine features.
-
-    Per coordinate, channel pairs (2i, 2i + 1) share the frequency 1 / T^(2i / channels) and hold
-    (sin, cos) of ``2 pi * coord`` times it (DAB-DETR's embedding); coordinates are concatenated in
-    the order given.
-    """
-    coords = coords.float()
-    index = torch.arange(channels_per_coord, device=coords.device, dtype=torch.float32)
-    freqs = SINE_TEMPERATURE ** (SIN_COS * torch.div(index, SIN_COS, rounding_mode="floor") / channels_per_coord)
-    phase = coords[..., None] * SINE_SCALE / freqs
-    embed = torch.stack([phase[..., 0::2].sin(), phase[..., 1::2].cos()], dim=-1).flatten(-2)
-    return embed.flatten(-2)
-
-
 def waypoint_embedding(points: torch.Tensor, embed_dim: int) -> torch.Tensor:
     """(..., 2) waypoints (x, y) -> (..., embed_dim) sine features, y's half first (DiffusionDrive's
     ``gen_sineembed_for_position`` order, so imported weights see the layout they were trained on)."""
     return sine_embedding(points.flip(-1), embed_dim // XY_DIMS)
-
-
-def timestep_embedding(timesteps: torch.Tensor, dim: int) -> torch.Tensor:
-    """(B,) integer timesteps -> (B, dim) float32 sinusoidal embedding.
-
-    Frequencies exp(-ln(T) i / (dim/2 - 1)) for i < dim/2, sines then cosines: DiffusionDrive's
-    ``SinusoidalPosEmb`` (diffusion policy's), whose lowest frequency is exactly 1 / T.
-    """
-    half = dim // SIN_COS
-    step = math.log(SINE_TEMPERATURE) / (half - 1)
-    freqs = torch.exp(torch.arange(half, device=timesteps.device) * -step)
-    args = timesteps[:, None] * freqs[None, :]
-    return torch.cat([args.sin(), args.cos()], dim=-1).float()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -429,7 +394,7 @@ class TrajectoryDecoderLayer(nn.Module):
         self.ego_norm = Float32LayerNorm(d_model)
         self.ffn = nn.Sequential(nn.Linear(d_model, cfg.d_ffn), nn.ReLU(), nn.Linear(cfg.d_ffn, d_model))
         self.ffn_norm = Float32LayerNorm(d_model)
-        self.film = nn.Sequential(nn.Mish(), nn.Linear(d_model, SIN_COS * d_model))
+        self.film = nn.Sequential(nn.Mish(), nn.Linear(d_model, FILM_PARTS * d_model))
         if cfg.zero_init_film:
             nn.init.zeros_(self.film[-1].weight)
             nn.init.zeros_(self.film[-1].bias)
@@ -453,7 +418,7 @@ class TrajectoryDecoderLayer(nn.Module):
         query = self.ego_norm(query + self.ego_dropout(self.ego_attention(query, ego_memory, ego_memory)))
         ffn = self.ffn(query)
         query = self.ffn_norm(query + ffn if self.config.ffn_residual else ffn)
-        scale, shift = self.film(time_embed).chunk(SIN_COS, dim=-1)
+        scale, shift = self.film(time_embed).chunk(FILM_PARTS, dim=-1)
         query = query * (1.0 + scale[:, None]) + shift[:, None]
         logits = self.cls_head(query).squeeze(-1).float()
         batch, modes = query.shape[:2]
@@ -559,7 +524,7 @@ class TruncatedDiffusionPlanner(nn.Module):
         bev_tokens: Optional[torch.Tensor] = None,
         status: Optional[torch.Tensor] = None,
         num_inference_steps: Optional[int] = None,
-    ) -> Dict[str, torch.Tensor]:
+    ) -> PlannerOutput:
         """Plan.
 
         :param ego_query: (B, 1, D) ego query of the perception neck.
@@ -568,7 +533,7 @@ class TruncatedDiffusionPlanner(nn.Module):
         :param bev_tokens: (B, D, h, w) the neck's BEV tokens; required iff bev_value is "diffusiondrive".
         :param status: (B, status_dim) status vector; required iff ``status_dim > 0``.
         :param num_inference_steps: DDIM steps in eval mode (default: the config's).
-        :return: dict, see the module docstring.
+        :return: the plan and every mode (module docstring).
         """
         cfg = self.config
         if ego_query.dim() != 3 or ego_query.shape[1:] != (1, cfg.d_model):
@@ -601,9 +566,4 @@ class TruncatedDiffusionPlanner(nn.Module):
 
         best = mode_logits[:, -1].argmax(dim=-1)
         trajectory = mode_trajectories[torch.arange(batch, device=best.device), -1, best]
-        return {
-            "trajectory": trajectory,
-            "mode_trajectories": mode_trajectories,
-            "mode_logits": mode_logits,
-            "mode_anchors": self.anchors[None].expand(batch, -1, -1, -1),
-        }
+        return PlannerOutput(trajectory, mode_trajectories, mode_logits, self.anchors[None].expand(batch, -1, -1, -1))

@@ -29,6 +29,8 @@ import torch
 from diffusers import DDIMScheduler
 
 from navsim_gmf.common.validation import reject_non_finite
+from navsim_gmf.geometry import XY_DIMS
+from navsim_gmf.ops.numerics import compute_dtype
 
 # The planner predicts the clean trajectory (diffusers' "sample"), as DiffusionDrive.
 SUPPORTED_PREDICTION_TYPES = ("sample",)
@@ -40,7 +42,6 @@ INFERENCE_SCHEDULE_DIFFUSIONDRIVE, INFERENCE_SCHEDULE_EVEN = "diffusiondrive", "
 INFERENCE_SCHEDULES = (INFERENCE_SCHEDULE_DIFFUSIONDRIVE, INFERENCE_SCHEDULE_EVEN)
 # The end of the chain (abar = 1) in a (t, t_prev) pair.
 CHAIN_END = -1
-XY_DIMS = 2
 NORMALISED_SPAN = 2.0  # width of [-1, 1]
 MIN_INFERENCE_STEPS = 1
 
@@ -138,11 +139,6 @@ class DiffusionConfig:
         return max(self.inference_start_timestep, 1)
 
 
-def _compute_dtype(tensor: torch.Tensor) -> torch.dtype:
-    """float32 for half precision (schedule arithmetic near 1 needs it), float64 kept."""
-    return torch.promote_types(tensor.dtype, torch.float32)
-
-
 def alphas_cumprod_ref(config: DiffusionConfig) -> np.ndarray:
     """Plain float64 reference of the cumulative alpha products, from the schedule's definition."""
     steps = config.num_train_timesteps
@@ -213,7 +209,7 @@ class TruncatedDiffusion:
         """
         if timesteps.shape != sample.shape[:1]:
             raise ValueError(f"timesteps must have shape ({sample.shape[0]},), got {tuple(timesteps.shape)}")
-        dtype = _compute_dtype(sample)
+        dtype = compute_dtype(sample)  # schedule arithmetic near 1 needs float32
         abar = self.alphas_cumprod(timesteps).to(dtype).view(-1, *([1] * (sample.dim() - 1)))
         return abar.sqrt() * sample.to(dtype) + (1.0 - abar).sqrt() * noise.to(dtype)
 
@@ -270,7 +266,7 @@ class TruncatedDiffusion:
         ``prev_timestep < 0`` means the end of the chain (abar = 1): the result is the clipped
         prediction. Float32 for half-precision inputs, float64 kept (for the reference test).
         """
-        dtype = _compute_dtype(sample)
+        dtype = compute_dtype(sample)  # schedule arithmetic near 1 needs float32
         x0 = predicted_sample.to(dtype)
         abar_t = self._alphas_cumprod[timestep].to(sample.device, dtype)
         abar_prev = (

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from navsim_gmf.common.validation import reject_non_finite
+from navsim_gmf.geometry import box_corners_xy
 
 # NAVSIM's camera keys in the logs (lower-cased they become the `Cameras` attributes)
 CAMERA_NAMES = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
@@ -160,9 +161,7 @@ class GroundScene:
 def box_corners(box: np.ndarray) -> np.ndarray:
     """8 corners (8, 3) of [x, y, z, l, w, h, heading]: bottom face 0-3, top face 4-7."""
     x, y, z, length, width, height, heading = box
-    local = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * np.array([length / 2, width / 2])
-    c, s = np.cos(heading), np.sin(heading)
-    xy = local @ np.array([[c, s], [-s, c]]) + np.array([x, y])
+    xy = box_corners_xy(x, y, heading, length, width)
     bottom = np.column_stack([xy, np.full(4, z - height / 2)])
     top = np.column_stack([xy, np.full(4, z + height / 2)])
     return np.concatenate([bottom, top])

@@ -21,6 +21,7 @@ from typing import Callable, Optional, Tuple
 import numpy as np
 
 from navsim_gmf.common.validation import reject_non_finite
+from navsim_gmf.geometry import box_corners_xy
 
 PCD_FIELDS = ("x", "y", "z", "intensity", "ring", "lidar_info")
 PCD_VERSION = "0.7"
@@ -85,11 +86,7 @@ def _azimuth_half_spans(origin: np.ndarray, boxes: np.ndarray) -> Tuple[np.ndarr
     """Azimuth of each box centre seen from the origin and the half-angle its footprint covers."""
     rel = boxes[:, :2] - origin[None, :2]
     centre_az = np.arctan2(rel[:, 1], rel[:, 0])
-    c, s = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
-    signs = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]], dtype=np.float64)
-    local = signs[None] * (boxes[:, None, 3:5] / 2)
-    corners = rel[:, None, :] + np.stack([c[:, None] * local[..., 0] - s[:, None] * local[..., 1],
-                                          s[:, None] * local[..., 0] + c[:, None] * local[..., 1]], -1)
+    corners = box_corners_xy(rel[:, 0], rel[:, 1], boxes[:, 6], boxes[:, 3], boxes[:, 4])
     corner_az = np.arctan2(corners[..., 1], corners[..., 0])
     half = np.abs(np.angle(np.exp(1j * (corner_az - centre_az[:, None])))).max(1) + AZIMUTH_MARGIN_RAD
     # the origin over (or next to) the footprint: every azimuth may hit

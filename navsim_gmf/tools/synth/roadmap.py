@@ -176,9 +176,6 @@ class RoadMap:
             return self.lanes[fid].lane_group_fid
         return self.connectors[fid].lane_group_connector_fid
 
-    def lane_marking_lines(self) -> List[Tuple[LineString, int]]:
-        return list(self.boundaries.values())
-
 
 def _rot90(v: np.ndarray) -> np.ndarray:
     return np.array([-v[1], v[0]], dtype=np.float64)

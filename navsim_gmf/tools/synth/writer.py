@@ -159,7 +159,6 @@ def write_log(sim: LogSimulation, out_root: Path, split: str, log_name: str, log
     rig = build_camera_rig(config.camera)
     index = _MapIndex(sim.road_map)
     scene_token = "".join(f"{int(b):02x}" for b in rng.integers(0, 256, 8))
-    radius = max(config.camera.render_radius_m, config.lidar.max_range_m)
     frames: List[Dict] = []
     for frame_index, state in enumerate(sim.frames):
         token = "".join(f"{int(b):02x}" for b in rng.integers(0, 256, 8))
@@ -241,22 +240,3 @@ def write_log(sim: LogSimulation, out_root: Path, split: str, log_name: str, log
     # protocol 4: readable by NAVSIM's Python 3.9. Atomic: an interrupted run leaves no half pickle.
     atomic_write_bytes(pkl, pickle.dumps(frames, protocol=4))
     return pkl
-
-
-def render_frame_images(sim: LogSimulation, frame_index: int, config: WriterConfig,
-                        cameras: Tuple[str, ...] = ("CAM_F0",)) -> Dict[str, np.ndarray]:
-    """Renders selected cameras of one frame without writing (previews, tests)."""
-    state = sim.frames[frame_index]
-    pose = state.ego_pose
-    index = _MapIndex(sim.road_map)
-    boxes = state.boxes.copy()
-    boxes[:, :2] = global_to_ego(pose, boxes[:, :2])
-    boxes[:, 6] = boxes[:, 6] - pose[2]
-    rings = lambda name: [global_to_ego(pose, r) for i in index.near(name, pose[:2], config.camera.render_radius_m)  # noqa: E731
-                          for r in _polygon_rings(getattr(index, name)[i])]
-    markings = [(global_to_ego(pose, np.asarray(index.markings[i][0].coords)), index.markings[i][1])
-                for i in index.near("markings", pose[:2], config.camera.render_radius_m)]
-    scene = GroundScene(rings("walkways"), rings("roads"), rings("crosswalks"), markings, boxes,
-                        [class_color(n, t) for n, t in zip(state.names, state.track_tokens)])
-    rig = build_camera_rig(config.camera)
-    return {name: render_camera(rig[name], scene) for name in cameras}

@@ -1,7 +1,7 @@
-"""GM-Fusion and the other compositions of fusion components (the paper's Figure 2, right).
+"""The gated-fusion skeleton: GM-Fusion and the variants that drop some of its parts (Figure 2, right).
 
-`GMFusionStage` is one skeleton whose components are injected by the variant factories of
-`registry.py`; with all of them present it is the full GM-Fusion stage:
+`GatedFusionStage` always has the gated cross-attention; the variants of `variants/` inject the
+other components, and with every one present it is the full GM-Fusion stage (variant `gmf`):
 
     image (B, Ci, Hi, Wi)           lidar (B, Cl, Hl, Wl)        image_pyramid [levels 1..k]
          \\                          /
@@ -16,10 +16,9 @@
     (5)  lidar_out = lidar + out_proj(bev)                              (1x1 conv, residual)
     (6)  image_out = image_a + feedback(mean over cells of out_proj(bev))  (per-channel, optional)
 
-`CrossMambaFusionStage` is the `c_effimamba` baseline: TransFuser's fusion block with its GPT replaced
-by one EfficientVMamba block over a canvas that places the LiDAR map and the camera map (pooled to
-the BEV grid) side by side. `SelfAttentionStage` adapts TransFuser's GPT stage to `FusionStage`.
-See docs/fusion.md for why each choice was made.
+`ca`, `ca_effimamba`, `hca_effimamba` and `hca_bevssm` are this skeleton with fixed parts missing or
+swapped (neighbouring rows of the paper's fusion-style table differ in one component). See
+docs/fusion.md for why each choice was made.
 """
 
 from __future__ import annotations
@@ -28,19 +27,21 @@ from dataclasses import dataclass
 from typing import Optional, Sequence, Tuple
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
-from navsim_gmf.model.fusion.base import FusionStage
 from navsim_gmf.common.validation import reject_non_finite
-
-# Width axis of a (B, C, H, W) map: the c_effimamba canvas is laid out along it.
-WIDTH_DIM = 3
+from navsim_gmf.model.fusion.base import FusionStage, StageSpec
+from navsim_gmf.model.fusion.bev_ssm import BEVSSMBlock
+from navsim_gmf.model.fusion.channel_attention import ChannelAttentionAlign
+from navsim_gmf.model.fusion.cross_attention import GatedCrossAttention
+from navsim_gmf.model.fusion.effimamba import EfficientMambaBlock
+from navsim_gmf.model.fusion.hca import HierarchicalDeformableCrossAttention
 
 
 @dataclass
-class GMFusionConfig:
-    """Settings of the GM-Fusion skeleton that belong to no single component."""
+class GatedFusionConfig:
+    """Settings of the gated-fusion skeleton that belong to no single component (every variant built
+    on `GatedFusionStage` reads them; FusionConfig.gm_fusion)."""
 
     # Feed the LiDAR-branch update back into the camera branch as a per-channel offset computed from
     # its mean over the BEV cells. True gives the camera branch LiDAR context in every variant of the
@@ -70,8 +71,9 @@ class ParallelBEVBlocks(nn.Module):
         return aligned_sum + self.fused_block(fused)
 
 
-class GMFusionStage(FusionStage):
-    """The GM-Fusion skeleton (module docstring); `None` components are replaced as documented.
+class GatedFusionStage(FusionStage):
+    """The gated-fusion skeleton (module docstring); `None` components are replaced as documented.
+    GM-Fusion when every component is present.
 
     :param align: cross-modal channel alignment, or None for the identity.
     :param cross_attention: gated BEV-to-camera cross-attention (always present: the skeleton's
@@ -83,7 +85,7 @@ class GMFusionStage(FusionStage):
 
     def __init__(
         self,
-        config: GMFusionConfig,
+        config: GatedFusionConfig,
         image_channels: int,
         lidar_channels: int,
         cross_attention: nn.Module,
@@ -131,51 +133,27 @@ class GMFusionStage(FusionStage):
         return image_out, lidar_out
 
 
-class CrossMambaFusionStage(FusionStage):
-    """`c_effimamba`: EfficientVMamba over [LiDAR map | camera pooled to the BEV grid].
-
-    The camera map is average-pooled to the LiDAR grid (Hl, Wl) and projected to the LiDAR width by a
-    1x1 conv (un-gated), placed to the right of the LiDAR map to form a (B, Cl, Hl, 2 Wl) canvas, run
-    through one EfficientVMamba block, split, projected back by 1x1 convs and added to both branches
-    (the camera half bilinearly upsampled to (Hi, Wi)), as TransFuser does with its GPT's tokens.
-    With `image_output_used` False the camera branch is returned unchanged (no camera projection).
-    """
-
-    def __init__(
-        self, image_channels: int, lidar_channels: int, mamba_block: nn.Module, image_output_used: bool = True
-    ) -> None:
-        super().__init__(image_channels, lidar_channels)
-        self.image_to_bev = nn.Conv2d(image_channels, lidar_channels, kernel_size=1)
-        self.mamba_block = mamba_block
-        self.lidar_out = nn.Conv2d(lidar_channels, lidar_channels, kernel_size=1)
-        self.image_out = (
-            nn.Conv2d(lidar_channels, image_channels, kernel_size=1) if image_output_used else None
-        )
-
-    def fuse(
-        self, image: torch.Tensor, lidar: torch.Tensor, image_pyramid: Sequence[torch.Tensor]
-    ) -> Tuple[torch.Tensor, torch.Tensor]:
-        bev_height, bev_width = lidar.shape[2:]
-        camera = self.image_to_bev(F.adaptive_avg_pool2d(image, (bev_height, bev_width)))
-        canvas = self.mamba_block(torch.cat((lidar, camera.to(lidar.dtype)), dim=WIDTH_DIM))
-        lidar_part, camera_part = canvas.split(bev_width, dim=WIDTH_DIM)
-        lidar_out = lidar + self.lidar_out(lidar_part)
-        if self.image_out is None:
-            return image, lidar_out
-        camera_update = F.interpolate(
-            self.image_out(camera_part), size=image.shape[2:], mode="bilinear", align_corners=False
-        )
-        return image + camera_update.to(image.dtype), lidar_out
+# The parallel SSM block kinds the skeleton's variants use.
+SSM_BLOCK_EFFIMAMBA, SSM_BLOCK_BEV_SSM = "effimamba", "bev_ssm"
 
 
-class SelfAttentionStage(FusionStage):
-    """`sa`: adapts TransFuser's GPT fusion module (self_attention.py) to the stage contract."""
+def build_gated_fusion(spec: StageSpec, *, channel_attention: bool, ssm_block: Optional[str], hca: bool) -> GatedFusionStage:
+    """The skeleton with the named parts (components are built in this fixed order, so a variant's
+    initial weights do not depend on how its factory is written)."""
+    config, image_channels, lidar_channels = spec.config, spec.image_channels, spec.lidar_channels
 
-    def __init__(self, image_channels: int, lidar_channels: int, module: nn.Module) -> None:
-        super().__init__(image_channels, lidar_channels)
-        self.module = module
+    def ssm() -> nn.Module:
+        if ssm_block == SSM_BLOCK_EFFIMAMBA:
+            return EfficientMambaBlock(config.effimamba, lidar_channels)
+        return BEVSSMBlock(config.bev_ssm, lidar_channels)
 
-    def fuse(
-        self, image: torch.Tensor, lidar: torch.Tensor, image_pyramid: Sequence[torch.Tensor]
-    ) -> Tuple[torch.Tensor, torch.Tensor]:
-        return self.module(image, lidar, image_pyramid)
+    return GatedFusionStage(
+        config.gm_fusion,
+        image_channels,
+        lidar_channels,
+        cross_attention=GatedCrossAttention(config.cross_attention, lidar_channels, image_channels),
+        align=ChannelAttentionAlign(config.channel_attention, image_channels, lidar_channels) if channel_attention else None,
+        bev_blocks=ParallelBEVBlocks(ssm(), ssm(), ssm()) if ssm_block is not None else None,
+        hca=HierarchicalDeformableCrossAttention(config.hca, lidar_channels, spec.pyramid_channels) if hca else None,
+        image_output_used=spec.image_output_used,
+    )

@@ -7,24 +7,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from navsim_gmf.model.fusion import (
-    CrossMambaFusionStage,
-    GMFusionConfig,
-    GMFusionStage,
-    ParallelBEVBlocks,
-    SelfAttentionStage,
-)
+from navsim_gmf.model.fusion.gated_fusion import GatedFusionConfig, GatedFusionStage, ParallelBEVBlocks
+from navsim_gmf.model.fusion.variants.c_effimamba import CrossMambaFusionStage
+from navsim_gmf.model.fusion.variants.sa import SelfAttentionStage
 
 CHANNELS = 8
 
 
-@pytest.fixture(autouse=True, scope="module")
-def single_thread():
-    """One intra-op thread: on the shared 2-core CPU, oversubscribed OpenMP threads are 5-10x slower."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 class ScaleBranches(nn.Module):
@@ -84,8 +74,8 @@ def inputs(batch=2):
 def test_full_skeleton_follows_the_documented_equations():
     hca = RecordingHCA()
     cross = MeanCrossAttention()
-    stage = GMFusionStage(
-        GMFusionConfig(image_feedback=True),
+    stage = GatedFusionStage(
+        GatedFusionConfig(image_feedback=True),
         CHANNELS,
         CHANNELS,
         cross_attention=cross,
@@ -118,7 +108,7 @@ def test_full_skeleton_follows_the_documented_equations():
 
 def test_missing_components_are_replaced_as_documented():
     """No alignment -> identity; no SSM blocks -> query = fused map; no HCA -> skipped."""
-    stage = GMFusionStage(GMFusionConfig(image_feedback=False), CHANNELS, CHANNELS, cross_attention=MeanCrossAttention())
+    stage = GatedFusionStage(GatedFusionConfig(image_feedback=False), CHANNELS, CHANNELS, cross_attention=MeanCrossAttention())
     identity_1x1(stage.out_proj)
     assert stage.image_feedback is None
     image, lidar, pyramid = inputs()
@@ -130,8 +120,8 @@ def test_missing_components_are_replaced_as_documented():
 
 
 def test_image_feedback_is_dropped_when_the_camera_output_is_unused():
-    stage = GMFusionStage(
-        GMFusionConfig(image_feedback=True), CHANNELS, CHANNELS, cross_attention=MeanCrossAttention(),
+    stage = GatedFusionStage(
+        GatedFusionConfig(image_feedback=True), CHANNELS, CHANNELS, cross_attention=MeanCrossAttention(),
         image_output_used=False,
     )
     assert stage.image_feedback is None
@@ -197,4 +187,4 @@ def test_stage_that_changes_shapes_is_rejected():
 
 def test_config_validation():
     with pytest.raises(ValueError, match="image_feedback"):
-        GMFusionConfig(image_feedback="no")
+        GatedFusionConfig(image_feedback="no")

@@ -1,0 +1,135 @@
+"""navsim_gmf.ops.numerics: compute dtype, float32 normalisation and attention, sine embeddings."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from torch import nn
+
+from navsim_gmf.ops.numerics import (
+    ChannelLayerNorm,
+    Float32LayerNorm,
+    attention_float32,
+    attention_ref,
+    compute_dtype,
+    multi_head_attention,
+    multi_head_attention_ref,
+    sine_embedding,
+    sine_position_2d,
+    split_heads,
+    timestep_embedding,
+)
+
+
+def _randn(*shape, seed=0, dtype=torch.float32):
+    return torch.randn(*shape, generator=torch.Generator().manual_seed(seed), dtype=dtype)
+
+
+@pytest.mark.parametrize("dtypes,expected", [
+    ((torch.float16,), torch.float32), ((torch.bfloat16,), torch.float32), ((torch.float32,), torch.float32),
+    ((torch.float64,), torch.float64), ((torch.float16, torch.float64), torch.float64),
+])
+def test_compute_dtype(dtypes, expected):
+    assert compute_dtype(*dtypes) == expected
+    assert compute_dtype(*(torch.zeros(1, dtype=d) for d in dtypes)) == expected
+
+
+def test_layer_norms_equal_torch_in_float64_and_keep_its_parameters():
+    torch.manual_seed(0)
+    reference = nn.LayerNorm(6).double()
+    with torch.no_grad():
+        reference.weight.uniform_(0.5, 1.5)
+        reference.bias.uniform_(-1.0, 1.0)
+    mine = Float32LayerNorm(6).double()
+    mine.load_state_dict(reference.state_dict())  # same keys
+    tokens = _randn(2, 5, 6, dtype=torch.float64)
+    torch.testing.assert_close(mine(tokens), reference(tokens), rtol=0, atol=0)
+    channels = ChannelLayerNorm(6).double()
+    channels.norm.load_state_dict(reference.state_dict())
+    feature_map = _randn(2, 6, 3, 4, dtype=torch.float64)
+    expected = reference(feature_map.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+    torch.testing.assert_close(channels(feature_map), expected, rtol=0, atol=0)
+
+
+def test_layer_norm_runs_in_float32_under_half_autocast():
+    # Values whose variance overflows float16 (|x|^2 > 65504): a float16 norm returns inf / NaN.
+    x = (_randn(1, 4, 8) * 1000.0).half()
+    norm = Float32LayerNorm(8)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = norm(x)
+    assert out.dtype == torch.float16 and torch.isfinite(out).all()
+    torch.testing.assert_close(out.float(), nn.LayerNorm(8)(x.float()), rtol=2e-3, atol=2e-3)
+
+
+def test_attention_paths_agree_with_the_reference_float64():
+    q, k, v = (split_heads(_randn(2, length, 8, seed=seed, dtype=torch.float64), 2)
+               for seed, length in ((0, 7), (1, 5), (2, 5)))
+    reference = attention_ref(q, k, v)
+    fused, no_weights = attention_float32(q, k, v)
+    explicit, weights = attention_float32(q, k, v, fused=False)
+    assert no_weights is None and weights.shape == (2, 2, 7, 5)
+    torch.testing.assert_close(fused, reference, rtol=0.0, atol=1e-12)
+    torch.testing.assert_close(explicit, reference, rtol=0.0, atol=0.0)
+
+
+def test_key_padding_mask_removes_keys_exactly():
+    q, k, v = (split_heads(_randn(1, length, 4, seed=seed, dtype=torch.float64), 1)
+               for seed, length in ((0, 3), (1, 4), (2, 4)))
+    mask = torch.tensor([[False, True, False, True]])
+    masked, weights = attention_float32(q, k, v, key_padding_mask=mask)
+    assert torch.equal(weights[..., 1], torch.zeros_like(weights[..., 1]))
+    torch.testing.assert_close(masked, attention_ref(q, k[:, :, [0, 2]], v[:, :, [0, 2]]), rtol=0, atol=1e-12)
+
+
+def test_attention_dropout_acts_on_the_weights_in_training_only():
+    q, k, v = (split_heads(_randn(1, 6, 4, seed=seed), 1) for seed in range(3))
+    dropout = nn.Dropout(0.5)
+    eval_out, _ = attention_float32(q, k, v, dropout.eval())
+    torch.testing.assert_close(eval_out, attention_ref(q, k, v))
+    torch.manual_seed(0)
+    train_out, weights = attention_float32(q, k, v, dropout.train())
+    torch.manual_seed(0)
+    expected = nn.functional.dropout(weights, 0.5, training=True) @ v
+    torch.testing.assert_close(train_out, expected)
+
+
+def test_sine_embedding_values():
+    embed = sine_embedding(torch.tensor([[0.0, 0.5]]), 4)
+    assert embed.shape == (1, 8)
+    # Channel pairs (sin, cos) at frequencies 1 and 1/100 of 2*pi*v.
+    expected_x = torch.tensor([0.0, 1.0, 0.0, 1.0])
+    v = 0.5 * 2 * math.pi
+    expected_y = torch.tensor([math.sin(v), math.cos(v), math.sin(v / 100), math.cos(v / 100)])
+    torch.testing.assert_close(embed[0], torch.cat([expected_x, expected_y]))
+
+
+def test_timestep_embedding_values():
+    """sin / cos of t * exp(-ln(1e4) i / (dim/2 - 1)): frequencies 1, 1e4^(-1/3), 1e4^(-2/3), 1e-4."""
+    embed = timestep_embedding(torch.tensor([0, 10]), 8)
+    freqs = [1.0, 1e4 ** (-1 / 3), 1e4 ** (-2 / 3), 1e-4]
+    expected = torch.tensor([[0.0] * 4 + [1.0] * 4,
+                             [math.sin(10 * f) for f in freqs] + [math.cos(10 * f) for f in freqs]])
+    torch.testing.assert_close(embed, expected)
+    assert embed.dtype == torch.float32
+
+
+def test_multi_head_attention_matches_reference_float64():
+    query, key, value = _randn(2, 7, 8, dtype=torch.float64), _randn(2, 5, 8, seed=1, dtype=torch.float64), \
+        _randn(2, 5, 8, seed=2, dtype=torch.float64)
+    ref = multi_head_attention_ref(query, key, value, heads=2)
+    torch.testing.assert_close(multi_head_attention(query, key, value, heads=2), ref, rtol=0.0, atol=1e-12)
+    explicit, weights = multi_head_attention(query, key, value, heads=2, return_weights=True)
+    torch.testing.assert_close(explicit, ref, rtol=0.0, atol=1e-12)
+    assert weights.shape == (2, 2, 7, 5)
+
+
+def test_sine_position_2d_values():
+    code = sine_position_2d(2, 3, 4, torch.device("cpu"), torch.float64)  # one frequency per axis
+    row, col = 1, 2
+    angle_row = (row + 0.5) / 2 * 2 * math.pi
+    angle_col = (col + 0.5) / 3 * 2 * math.pi
+    expected = torch.tensor([math.sin(angle_row), math.cos(angle_row), math.sin(angle_col), math.cos(angle_col)],
+                            dtype=torch.float64)
+    torch.testing.assert_close(code[row * 3 + col], expected, rtol=0.0, atol=1e-12)
