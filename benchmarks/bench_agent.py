@@ -59,7 +59,16 @@ def baseline() -> Tuple[str, Any]:
         from nuplan.planning.simulation.trajectory.trajectory_sampling import TrajectorySampling
 
         kwargs["trajectory_sampling"] = TrajectorySampling(time_horizon=4, interval_length=0.5)
-    return "navsim_transfuser", TransfuserAgent(**kwargs)
+    # TransFuser's backbone asks the timm hub for ImageNet weights unconditionally; weights do not
+    # change the timing, so build it offline with random ones.
+    import timm
+
+    create_model = timm.create_model
+    timm.create_model = lambda *args, **options: create_model(*args, **{**options, "pretrained": False})
+    try:
+        return "navsim_transfuser", TransfuserAgent(**kwargs)
+    finally:
+        timm.create_model = create_model
 
 
 def lidar_shape(agent: Any) -> Tuple[int, int, int]:

@@ -9,11 +9,13 @@ import torch
 
 from navsim_gmf.model.planner.anchors import kinematic_anchor_set
 from navsim_gmf.model.planner.decoder import (
+    LayerValue,
     PlannerConfig,
     TrajectoryBEVSampler,
     TruncatedDiffusionPlanner,
     bev_bilinear_sample,
     bev_bilinear_sample_ref,
+    bilinear_footprint,
     waypoint_embedding,
 )
 from navsim_gmf.ops.numerics import sine_embedding
@@ -103,7 +105,7 @@ def test_point_sampler_reads_the_waypoint_cells_with_uniform_weights():
     value[0, :, 42, 27] = torch.arange(1.0, D + 1)
     points = torch.full((1, 1, P, 2), 20.5)
     points[0, 0, 3] = torch.tensor([10.5, -4.5])
-    out = sampler(torch.randn(1, 1, D), points, value)
+    out = sampler(torch.randn(1, 1, D), points, LayerValue(value, projected=True))
     torch.testing.assert_close(out[0, 0], torch.arange(1.0, D + 1) / P)
 
 
@@ -117,11 +119,11 @@ def test_deformable_sampler_with_zero_offsets_reads_the_waypoint_cell():
     value[0, :, 42, 27] = torch.arange(1.0, D + 1)
     points = torch.zeros(1, 1, P, 2)
     points[..., 0], points[..., 1] = 10.5, -4.5
-    out = sampler(torch.randn(1, 1, D), points, value)
+    out = sampler(torch.randn(1, 1, D), points, LayerValue(value, projected=True))
     torch.testing.assert_close(out[0, 0], torch.arange(1.0, D + 1))
     # Moving the waypoints one cell forward (x + 1 m) leaves the spike behind.
     points[..., 0] = 11.5
-    assert sampler(torch.randn(1, 1, D), points, value).abs().max() == 0.0
+    assert sampler(torch.randn(1, 1, D), points, LayerValue(value, projected=True)).abs().max() == 0.0
 
 
 def test_waypoint_embedding_puts_y_first():
@@ -229,7 +231,7 @@ def test_bev_value_map_modes():
 
 
 def test_value_projection_runs_once_per_layer_and_forward(monkeypatch):
-    planner = _planner().eval()
+    planner = _planner(value_projection="dense").eval()
     calls = []
     for layer in planner.layers:
         layer.bev_sampler.value_proj.register_forward_hook(lambda *args: calls.append(1))
@@ -350,3 +352,73 @@ def test_status_optional_and_errors():
         _config(sampling_heads=5)
     with pytest.raises(ValueError, match="sampling_points"):
         _config(learn_offsets=False, sampling_points=2)
+
+
+# ----------------------------------------------------------------------------------------------
+# Sampled value projection (the batch-1 fast path) against the dense reference
+# ----------------------------------------------------------------------------------------------
+def _sample_points(batch: int, range_m: float, height: int) -> torch.Tensor:
+    """Random points, points past the map edge, and points exactly on cell centres and boundaries."""
+    generator = torch.Generator().manual_seed(4)
+    random = (torch.rand(batch, 5, 8, 2, generator=generator, dtype=torch.float64) * 2.4 - 1.2) * range_m
+    cell = 2 * range_m / height
+    on_grid = torch.tensor([[-range_m, -range_m], [range_m - cell / 2, 0.0], [0.0, cell], [cell / 2, -cell / 2],
+                            [range_m, range_m], [-range_m + cell, 3 * cell], [1e-9, -1e-9], [range_m - 1e-9, 0.0]],
+                           dtype=torch.float64)
+    return torch.cat([random, on_grid.expand(batch, 1, -1, -1)], dim=1)
+
+
+def test_projection_at_the_footprint_samples_like_the_dense_projection():
+    torch.manual_seed(0)
+    config = _config(bev_range_m=8.0).resolved()
+    sampler = TrajectoryBEVSampler(config).double()
+    bev = torch.randn(2, D, 16, 16, dtype=torch.float64)
+    points = _sample_points(2, 8.0, 16)
+    dense = sampler.project_value(bev)
+    cells = bilinear_footprint(points, 8.0, 16, 16)
+    sparse = sampler.project_value_at(bev, cells)
+    # Equal to the dense projection on the footprint, zero elsewhere.
+    flat_dense, flat_sparse = dense.permute(0, 2, 3, 1).reshape(-1, D), sparse.permute(0, 2, 3, 1).reshape(-1, D)
+    torch.testing.assert_close(flat_sparse[cells], flat_dense[cells], rtol=0, atol=1e-12)
+    outside = torch.ones(flat_sparse.shape[0], dtype=torch.bool)
+    outside[cells] = False
+    assert flat_sparse[outside].abs().max() == 0
+    assert len(cells) < flat_dense.shape[0] / 2  # it is a footprint, not the map
+    # ... and every bilinear sample reads only footprint cells.
+    torch.testing.assert_close(bev_bilinear_sample(sparse, points, 8.0), bev_bilinear_sample(dense, points, 8.0),
+                               rtol=0, atol=1e-12)
+    torch.testing.assert_close(bev_bilinear_sample(sparse, points, 8.0), bev_bilinear_sample_ref(dense, points, 8.0),
+                               rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("overrides", [{}, {"sampling_heads": 2, "sampling_points": 3, "learn_offsets": True}])
+def test_sampled_value_projection_plans_and_learns_like_dense(overrides):
+    # float32 (the planner's diffusion runs in float32): agreement to float rounding.
+    outputs, grads = {}, {}
+    for mode in ("dense", "sampled"):
+        planner = _planner(value_projection=mode, **overrides)
+        ego, agents, bev, tokens, _ = _inputs()
+        planner.eval()
+        with torch.no_grad():
+            outputs[mode] = planner(ego, agents, bev, tokens)
+        planner.train()
+        torch.manual_seed(5)
+        bev.requires_grad_(True)
+        out = planner(ego, agents, bev, tokens)
+        (out.mode_trajectories.sum() + out.mode_logits.sum()).backward()
+        grads[mode] = (bev.grad.clone(), planner.layers[0].bev_sampler.value_proj[0].weight.grad.clone())
+    for a, b in zip(outputs["dense"], outputs["sampled"]):
+        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5)
+    for a, b in zip(grads["dense"], grads["sampled"]):
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)
+
+
+def test_auto_value_projection_is_sampled_without_gradients_only(monkeypatch):
+    planner = _planner()
+    assert planner.config.value_projection == "auto"
+    ego, agents, bev, tokens, _ = _inputs()
+    with torch.no_grad():
+        assert {value.projected for value in planner.layer_values(bev, tokens)} == {False}
+    assert {value.projected for value in planner.layer_values(bev, tokens)} == {True}
+    with pytest.raises(ValueError, match="value_projection"):
+        _config(value_projection="sparse")

@@ -35,6 +35,7 @@ from navsim_gmf.tools.tables import markdown_table
 from navsim_gmf.common.validation import reject_non_finite
 
 EXIT_OK, EXIT_FAILED = 0, 1
+DESCRIPTION = "Run NAVSIM's own scripts end to end (cache, train, score, submit) on a synthetic split."
 
 # NAVSIM's `mini` train_test_split reads navsim_logs/mini and sensor_blobs/mini: the synthetic split
 # uses that folder name so NAVSIM's own split config applies unchanged.
@@ -49,6 +50,14 @@ PDM_SCRIPT = {VERSION_V1: "run_pdm_score.py", VERSION_V2: "run_pdm_score_one_sta
 # unless the scene filter lists them: an empty list gives an empty second stage.
 SUBMISSION_EXTRA = {VERSION_V1: [], VERSION_V2: ["++train_test_split.scene_filter.reactive_synthetic_initial_tokens=[]"]}
 METRIC_CACHE_KEY = {VERSION_V1: "cache.cache_path", VERSION_V2: "metric_cache_path"}
+
+# NAVSIM's worker configs (common/worker/*.yaml). NAVSIM's default is ray_distributed_no_torch;
+# the smoke run defaults to sequential, whose output the ray worker must reproduce
+# (tests/test_ray_worker.py).
+WORKER_SEQUENTIAL, WORKER_RAY, WORKER_THREAD_POOL = "sequential", "ray_distributed_no_torch", "single_machine_thread_pool"
+WORKERS = (WORKER_SEQUENTIAL, WORKER_RAY, WORKER_THREAD_POOL)
+# The override that sets a worker's parallelism.
+WORKER_THREADS_KEY = {WORKER_RAY: "worker.threads_per_node", WORKER_THREAD_POOL: "worker.max_workers"}
 
 AGENT = "gmf_drive"
 BASELINE_AGENTS = ("constant_velocity_agent", "human_agent")
@@ -97,6 +106,9 @@ class SmokeConfig:
     val_batches: int = DEFAULT_VAL_BATCHES
     step_timeout_s: int = DEFAULT_STEP_TIMEOUT_S
     reuse_split: bool = False  # skip generation when out/data already holds the split
+    # NAVSIM worker of caching and scoring (WORKERS) and its parallelism (None = all cores).
+    worker: str = WORKER_SEQUENTIAL
+    worker_threads: Optional[int] = None
     extra_agent_overrides: List[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -111,6 +123,11 @@ class SmokeConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"SmokeConfig.{name} must be >= 1, got {getattr(self, name)}")
         preset(self.preset)  # KeyError naming the known presets
+        if self.worker not in WORKERS:
+            raise ValueError(f"SmokeConfig.worker must be one of {WORKERS}, got {self.worker!r}")
+        if self.worker_threads is not None and (self.worker == WORKER_SEQUENTIAL or self.worker_threads < 1):
+            raise ValueError(f"SmokeConfig.worker_threads must be >= 1 and needs a parallel worker, got "
+                             f"{self.worker_threads} with worker {self.worker!r}")
 
 
 def flat_overrides(tree: Dict, prefix: str) -> List[str]:
@@ -225,12 +242,20 @@ class Step:
     argv: List[str]
 
 
+def worker_overrides(config: SmokeConfig) -> List[str]:
+    """NAVSIM's worker selection (and its thread count) as Hydra overrides."""
+    overrides = [f"worker={config.worker}"]
+    if config.worker_threads is not None:
+        overrides.append(f"{WORKER_THREADS_KEY[config.worker]}={config.worker_threads}")
+    return overrides
+
+
 def build_steps(config: SmokeConfig, paths: SmokePaths, package: Path, version: str) -> List[Step]:
     """The NAVSIM commands of the smoke run, in order (the checkpoint path is filled in later)."""
     scripts = package / SCRIPTS_SUBDIR
     logs = log_names(config)
     agent = [f"agent={AGENT}", *preset_overrides(config.preset), *config.extra_agent_overrides]
-    split = [f"train_test_split={SPLIT}", "worker=sequential",
+    split = [f"train_test_split={SPLIT}", *worker_overrides(config),
              f"train_test_split.scene_filter.log_names={hydra_list(logs)}"]
     scoring = [*split, f"train_test_split.scene_filter.frame_interval={SCORING_FRAME_INTERVAL}"]
     python = [config.python]
@@ -404,19 +429,24 @@ def run_smoke(config: SmokeConfig) -> Dict[str, object]:
 
 def smoke_main(argv: Optional[Sequence[str]] = None) -> int:
     """``navsim-gmf smoke --out DIR [--navsim-root DIR] [--logs 3 --frames 18 ...]``; 0 when every step passed."""
-    parser = argparse.ArgumentParser(prog="navsim-gmf smoke", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="navsim-gmf smoke", description=DESCRIPTION,
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--out", type=Path, required=True, help="working folder (split, NAVSIM_EXP_ROOT, logs)")
     parser.add_argument("--navsim-root", type=Path, help="NAVSIM checkout holding navsim/ (default: importable one)")
     parser.add_argument("--python", default=sys.executable, help="interpreter with NAVSIM installed")
     parser.add_argument("--logs", type=int, default=DEFAULT_LOGS, help="synthetic logs (last one is validation)")
     parser.add_argument("--frames", type=int, default=DEFAULT_FRAMES, help="2 Hz frames per log (>= 14)")
-    parser.add_argument("--seed", type=int, default=DEFAULT_SEED)
+    parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="seed of the synthetic split")
     parser.add_argument("--height", type=int, default=DEFAULT_IMAGE_SIZE[0], help="camera image height")
     parser.add_argument("--width", type=int, default=DEFAULT_IMAGE_SIZE[1], help="camera image width")
     parser.add_argument("--preset", default=DEFAULT_PRESET, help="agent size preset (navsim_gmf.tools.presets)")
-    parser.add_argument("--batch-size", type=int, default=DEFAULT_BATCH_SIZE)
+    parser.add_argument("--batch-size", type=int, default=DEFAULT_BATCH_SIZE, help="training batch size")
     parser.add_argument("--train-batches", type=int, default=DEFAULT_TRAIN_BATCHES, help="training steps of the epoch")
-    parser.add_argument("--val-batches", type=int, default=DEFAULT_VAL_BATCHES)
+    parser.add_argument("--val-batches", type=int, default=DEFAULT_VAL_BATCHES, help="validation batches of the epoch")
+    parser.add_argument("--worker", choices=WORKERS, default=WORKER_SEQUENTIAL,
+                        help="NAVSIM worker for caching and scoring (NAVSIM's own default is ray_distributed_no_torch)")
+    parser.add_argument("--worker-threads", type=int, default=None,
+                        help="threads/processes of a parallel worker (default: all cores)")
     parser.add_argument("--step-timeout", type=int, default=DEFAULT_STEP_TIMEOUT_S, help="seconds per NAVSIM script")
     parser.add_argument("--reuse-split", action="store_true", help="keep an existing <out>/data split")
     parser.add_argument("--agent-override", action="append", default=[],
@@ -428,7 +458,7 @@ def smoke_main(argv: Optional[Sequence[str]] = None) -> int:
             frames_per_log=args.frames, seed=args.seed, image_height=args.height, image_width=args.width,
             preset=args.preset, batch_size=args.batch_size, train_batches=args.train_batches,
             val_batches=args.val_batches, step_timeout_s=args.step_timeout, reuse_split=args.reuse_split,
-            extra_agent_overrides=list(args.agent_override),
+            extra_agent_overrides=list(args.agent_override), worker=args.worker, worker_threads=args.worker_threads,
         )
         summary = run_smoke(config)
     except (SmokeError, ValueError, KeyError) as error:

@@ -251,6 +251,7 @@ config:
     learn_offsets: false
     offset_init_radius_m: 1.0
     status_dim: 0
+    value_projection: auto
     diffusion:
       num_train_timesteps: 1000
       beta_start: 0.0001

@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, NamedTuple, Optional, Sequence
 
 import numpy as np
 import torch
@@ -67,6 +67,13 @@ BEV_VALUE_DIFFUSIONDRIVE, BEV_VALUE_FPN = "diffusiondrive", "fpn"
 BEV_VALUE_MODES = (BEV_VALUE_DIFFUSIONDRIVE, BEV_VALUE_FPN)
 # Hidden width of the timestep MLP, in multiples of d_model (DiffusionDrive: d_model * 4).
 TIME_MLP_EXPANSION = 4
+# How the decoder layers' 3x3 value projection runs (PlannerConfig.value_projection).
+VALUE_PROJECTION_DENSE, VALUE_PROJECTION_SAMPLED, VALUE_PROJECTION_AUTO = "dense", "sampled", "auto"
+VALUE_PROJECTIONS = (VALUE_PROJECTION_DENSE, VALUE_PROJECTION_SAMPLED, VALUE_PROJECTION_AUTO)
+# Candidate footprint of a bilinear sample, in cells either side of the sample's position: the
+# 2 x 2 cells around it, widened where the position lies this close to a cell boundary so that a
+# floor rounded the other way inside grid_sample cannot leave a read cell out.
+FOOTPRINT_GUARD_CELLS = 1e-3
 # Hidden Linear-ReLU-LayerNorm blocks of the classification branch, and hidden Linear-ReLU layers of
 # the regression branch (DiffusionDrive's plan_cls_branch / plan_reg_branch).
 CLS_HIDDEN_BLOCKS = 2
@@ -132,6 +139,11 @@ class PlannerConfig:
     # Status vector added as a second ego token (driving command reaches the planner directly);
     # 0 (DiffusionDrive) disables it and the planner takes the ego query only.
     status_dim: int = 0
+    # The per-layer 3x3 value projection: "dense" over the whole BEV map (once per forward, as
+    # DiffusionDrive), "sampled" only at the cells the bilinear samples read (per layer call:
+    # 20 modes x 8 waypoints read <= 15 % of a 64 x 64 map), "auto" = sampled when no gradient is
+    # taken (CPU scoring at batch 1), dense in training. The results agree to float rounding.
+    value_projection: str = VALUE_PROJECTION_AUTO
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
 
     def __post_init__(self) -> None:
@@ -148,6 +160,7 @@ class PlannerConfig:
             raise config_error(self, "waypoint_embed_dim", "divisible by 4")
         require_one_of(self, "waypoint_embed_space", WAYPOINT_EMBED_SPACES)
         require_one_of(self, "bev_value", BEV_VALUE_MODES)
+        require_one_of(self, "value_projection", VALUE_PROJECTIONS)
         require_fraction(self, "dropout", "attention_dropout")
         if not 0.0 < self.cls_prior_prob < 1.0:
             raise config_error(self, "cls_prior_prob", "in (0, 1)")
@@ -221,6 +234,33 @@ def bev_bilinear_sample_ref(value: torch.Tensor, points_m: torch.Tensor, range_m
     return out
 
 
+def bilinear_footprint(points_m: torch.Tensor, range_m: float, height: int, width: int) -> torch.Tensor:
+    """The cells :func:`bev_bilinear_sample` reads for ``points_m`` (N, ..., 2) on an (N, C, H, W)
+    map: sorted unique flat indices ``n * H * W + row * W + column`` (a superset at exact cell
+    boundaries, FOOTPRINT_GUARD_CELLS)."""
+    grid = metric_to_grid(points_m, range_m).reshape(points_m.shape[0], -1, XY_DIMS)
+    # grid_sample's align_corners=False mapping from [-1, 1] to pixel coordinates.
+    columns = ((grid[..., 0] + 1.0) * width - 1.0) / 2.0
+    rows = ((grid[..., 1] + 1.0) * height - 1.0) / 2.0
+
+    def candidates(position: torch.Tensor) -> torch.Tensor:
+        low, high = torch.floor(position - FOOTPRINT_GUARD_CELLS), torch.floor(position + FOOTPRINT_GUARD_CELLS)
+        return torch.stack([low, low + 1, high, high + 1], dim=-1).long()  # (N, M, 4)
+
+    row_ids, column_ids = candidates(rows)[..., :, None], candidates(columns)[..., None, :]
+    inside = (row_ids >= 0) & (row_ids < height) & (column_ids >= 0) & (column_ids < width)
+    sample = torch.arange(points_m.shape[0], device=points_m.device)[:, None, None, None]
+    flat = sample * (height * width) + row_ids * width + column_ids
+    return torch.unique(flat[inside])
+
+
+class LayerValue(NamedTuple):
+    """What a decoder layer samples: its projected value map, or the shared map it projects where read."""
+
+    map: torch.Tensor  # (B, D, H, W)
+    projected: bool
+
+
 class PlannerBEVValue(nn.Module):
     """The BEV map the decoder layers sample, (B, D, H, W).
 
@@ -264,8 +304,10 @@ class TrajectoryBEVSampler(nn.Module):
     ``sampling_points`` learned offsets (metres) around each waypoint (our ablations).
 
     ``project_value(bev_value (B, D, H, W)) -> (B, D, H, W)`` depends on the map alone, so a caller
-    denoising several times computes it once; ``forward(query (B, K, D), points_m (B, K, P, 2),
-    value (B, D, H, W) projected) -> (B, K, D)`` (before dropout and residual).
+    denoising several times computes it once; ``project_value_at`` computes it only where the
+    samples read (the fast path at batch 1; ``project_value`` is its reference);
+    ``forward(query (B, K, D), points_m (B, K, P, 2), value: LayerValue) -> (B, K, D)`` (before
+    dropout and residual).
     """
 
     def __init__(self, config: PlannerConfig) -> None:
@@ -306,6 +348,29 @@ class TrajectoryBEVSampler(nn.Module):
     def project_value(self, bev_value: torch.Tensor) -> torch.Tensor:  # noqa: D102
         return self.value_proj(bev_value)
 
+    def project_value_at(self, bev_value: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+        """:meth:`project_value` computed at ``cells`` (flat indices, :func:`bilinear_footprint`)
+        only, zero elsewhere: the 3x3 convolution as one matmul over the gathered patches.
+
+        (B, D, H, W) -> (B, D, H, W).
+        """
+        conv = self.value_proj[0]
+        batch, channels, height, width = bev_value.shape
+        pad_rows, pad_columns = conv.padding
+        padded = F.pad(bev_value, (pad_columns, pad_columns, pad_rows, pad_rows))
+        sample, cell = cells // (height * width), cells % (height * width)
+        kernel_rows = torch.arange(conv.kernel_size[0], device=cells.device)
+        kernel_columns = torch.arange(conv.kernel_size[1], device=cells.device)
+        # Padded coordinates: output cell (r, c) reads padded rows r .. r + kh - 1.
+        rows = (cell // width)[:, None, None] + kernel_rows[None, :, None]
+        columns = (cell % width)[:, None, None] + kernel_columns[None, None, :]
+        patches = padded[sample[:, None, None], :, rows, columns]  # (N, kh, kw, D)
+        patches = patches.permute(0, 3, 1, 2).reshape(cells.shape[0], -1)  # (N, D * kh * kw): the weight's order
+        projected = F.relu(F.linear(patches, conv.weight.reshape(conv.out_channels, -1), conv.bias))
+        grid = projected.new_zeros(batch, height * width, conv.out_channels)
+        grid[sample, cell] = projected
+        return grid.transpose(1, 2).unflatten(2, (height, width))
+
     def sampling_locations(self, query: torch.Tensor, points_m: torch.Tensor) -> torch.Tensor:
         """(B, K, D), (B, K, P, 2) -> (B, K, heads, P * points, 2) metric sampling locations."""
         cfg = self.config
@@ -320,12 +385,17 @@ class TrajectoryBEVSampler(nn.Module):
             batch, modes, cfg.sampling_heads, cfg.num_poses * cfg.sampling_points, XY_DIMS
         )
 
-    def forward(self, query: torch.Tensor, points_m: torch.Tensor, value: torch.Tensor) -> torch.Tensor:  # noqa: D102
+    def forward(self, query: torch.Tensor, points_m: torch.Tensor, value: LayerValue) -> torch.Tensor:  # noqa: D102
         cfg = self.config
         batch, modes, d_model = query.shape
         heads = cfg.sampling_heads
         samples = cfg.num_poses * cfg.sampling_points
         locations = self.sampling_locations(query, points_m)  # (B, K, h, S, 2)
+        if value.projected:
+            value = value.map
+        else:
+            height, width = value.map.shape[-2:]
+            value = self.project_value_at(value.map, bilinear_footprint(locations, cfg.bev_range_m, height, width))
         weight_logits = self.weights(query).float().view(batch, modes, heads, samples)
         with torch.autocast(device_type=query.device.type, enabled=False):
             weights = torch.softmax(weight_logits, dim=-1)
@@ -373,8 +443,9 @@ class TrajectoryDecoderLayer(nn.Module):
         q = q * (1 + scale(t)) + shift(t)
         logit = cls(q); x, y = points + reg(q)[:2]; heading = tanh(reg(q)[2]) * pi
 
-    forward(query (B, K, D), points_m (B, K, P, 2), value (B, D, H, W) projected by
-    ``bev_sampler.project_value``, agent_memory (B, A, D), ego_memory (B, E, D), time_embed (B, D))
+    forward(query (B, K, D), points_m (B, K, P, 2), value (a LayerValue: the map projected by
+    ``bev_sampler.project_value``, or the shared map to project where sampled), agent_memory
+    (B, A, D), ego_memory (B, E, D), time_embed (B, D))
     -> (query (B, K, D), trajectories (B, K, P, 3) metric, logits (B, K)).
     """
 
@@ -405,7 +476,7 @@ class TrajectoryDecoderLayer(nn.Module):
         self,
         query: torch.Tensor,
         points_m: torch.Tensor,
-        value: torch.Tensor,
+        value: LayerValue,
         agent_memory: torch.Tensor,
         ego_memory: torch.Tensor,
         time_embed: torch.Tensor,
@@ -475,16 +546,21 @@ class TruncatedDiffusionPlanner(nn.Module):
         status_token = self.status_encoding(status)[:, None].to(ego_query.dtype)
         return torch.cat([ego_query, status_token], dim=1)
 
-    def layer_values(self, bev_map: torch.Tensor, bev_tokens: Optional[torch.Tensor]) -> List[torch.Tensor]:
-        """Each layer's projected BEV value map, (B, D, H, W) each: computed once per forward."""
+    def layer_values(self, bev_map: torch.Tensor, bev_tokens: Optional[torch.Tensor]) -> List[LayerValue]:
+        """What each layer samples: its projected (B, D, H, W) value map, computed once per forward,
+        or (value_projection sampled / auto without gradients) the shared map, projected per call
+        where the samples read."""
         shared = self.bev_value(bev_map, bev_tokens)
-        return [layer.bev_sampler.project_value(shared) for layer in self.layers]
+        mode = self.config.value_projection
+        if mode == VALUE_PROJECTION_SAMPLED or (mode == VALUE_PROJECTION_AUTO and not torch.is_grad_enabled()):
+            return [LayerValue(shared, projected=False) for _ in self.layers]
+        return [LayerValue(layer.bev_sampler.project_value(shared), projected=True) for layer in self.layers]
 
     def decode(
         self,
         noisy_norm: torch.Tensor,
         timesteps: torch.Tensor,
-        values: Sequence[torch.Tensor],
+        values: Sequence[LayerValue],
         agent_memory: torch.Tensor,
         ego_memory: torch.Tensor,
     ) -> "tuple[torch.Tensor, torch.Tensor]":
