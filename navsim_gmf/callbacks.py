@@ -127,7 +127,11 @@ class VisualizationCallback(pl.Callback):
                 predictions = agent.forward({key: value.to(device) for key, value in features.items()})
         finally:
             agent.train(was_training)
-        camera_config = getattr(getattr(getattr(agent, "config", None), "features", None), "camera", None)
+        feature_config = getattr(getattr(agent, "config", None), "features", None)
+        camera_config = getattr(feature_config, "camera", None)
+        # The LiDAR colour bar names the channel and its scale when the agent's config is at hand.
+        pillar_config = getattr(feature_config, "pillars", None)
+        normalised = bool(getattr(feature_config, "normalize_lidar", True))
         paths = []
         plan = PlannerOutput.from_predictions(predictions)
         lidar = features.get(LIDAR_FEATURE_KEY)
@@ -138,7 +142,8 @@ class VisualizationCallback(pl.Callback):
                 None if lidar is None else lidar[index], None if bev_target is None else bev_target[index],
                 plan.trajectory[index], None if expert is None else expert[index],
                 plan.last_layer_modes[index], plan.last_layer_logits[index], plan.mode_anchors[index],
-                cameras=None, camera_config=camera_config, title=f"validation epoch {epoch}, sample {index}"))
+                cameras=None, camera_config=camera_config, title=f"validation epoch {epoch}, sample {index}",
+                pillar_config=pillar_config, lidar_normalised=normalised))
         return paths
 
 

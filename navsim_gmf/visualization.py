@@ -8,6 +8,9 @@ Camera projection (:func:`project_to_stitched`): ego-frame points go into each o
 cam_r0 through ``sensor2lidar`` (NAVSIM's "lidar" frame is the ego frame, docs/synth.md) and the
 pinhole intrinsics, then through the crop / stitch / resize of ``features/camera.py``, giving pixel
 coordinates of the stitched ``camera_feature`` (OpenCV convention: pixel i is centred at i).
+
+Every ``save_*`` function has a ``*_figure`` twin that returns the open figure (tests read its
+artists); the ``save_*`` one writes and closes it.
 """
 
 from __future__ import annotations
@@ -15,13 +18,15 @@ from __future__ import annotations
 import math
 from pathlib import Path
 from dataclasses import dataclass
-from typing import Any, Dict, List, NamedTuple, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Mapping, NamedTuple, Optional, Sequence, Tuple
 
 import matplotlib
 
 matplotlib.use("Agg")  # headless: scoring machines and CI have no display
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.patches import Patch  # noqa: E402
 
 from navsim_gmf.features.camera import UINT8_MAX  # noqa: E402
 from navsim_gmf.model.outputs import PlannerOutput  # noqa: E402
@@ -30,15 +35,38 @@ from navsim_gmf.model.outputs import PlannerOutput  # noqa: E402
 PANEL_SIZE_INCHES = 2.6
 DPI = 110
 MAX_PANEL_COLUMNS = 5
+# One text size (points) for every tick label, axis label, colour-bar label and legend, and one for
+# panel titles, so that no figure mixes sizes.
+FONT_SIZE = 7
+TITLE_FONT_SIZE = 8
+SUPTITLE_FONT_SIZE = 10
+# Colour bars: fraction of the panel they take and their gap to it (matplotlib's colorbar units).
+COLORBAR_FRACTION, COLORBAR_PAD = 0.046, 0.03
 # Robust colour limits: the 1st..99th percentile of occupied cells, so one tall return does not
 # flatten a whole channel.
 LOW_PERCENTILE, HIGH_PERCENTILE = 1.0, 99.0
+# Smallest colour range (value units): a constant channel still gets a valid colour bar.
+MIN_COLOUR_RANGE = 1e-6
+PILLAR_COLOUR_MAP = "viridis"
 TRAJECTORY_COLOURS = {"gt": "#2ca02c", "pred": "#d62728", "anchor": "#bbbbbb", "mode": "#1f77b4"}
+TRAJECTORY_LABELS = {"gt": "GT (expert)", "pred": "plan", "anchor": "anchors", "mode": "modes (opacity = score)"}
+# Modes are drawn with opacity MIN + (1 - MIN) * sigmoid(score): a zero-score mode stays visible.
+MIN_MODE_OPACITY = 0.15
+# Space (m) kept around the drawn maps and trajectories, so end points and markers are not on the frame.
+VIEW_MARGIN_M = 2.0
+# Units of the pillar channels' raw values (features/pillars.py); a channel absent here is unitless.
+PILLAR_CHANNEL_UNITS = {"max_x": "m", "max_y": "m", "max_z": "m", "max_dx": "m", "max_dy": "m", "max_dz": "m"}
+# Channels that are ratios in [0, 1] before and after normalisation (scale 1).
+PILLAR_RATIO_CHANNELS = ("linearity", "planarity", "sphericity", "anisotropy")
+PILLAR_HISTOGRAM_CHANNELS = ("above_split", "below_split")
+# Significant digits of a normalisation scale in a label (the intensity variance bound is 16256.25).
+SCALE_DIGITS = 5
 
 
-def save_figure(fig, path: Path) -> Path:
-    """Lay out, write (creating folders) and close a figure; returns the path."""
-    fig.tight_layout()
+def save_figure(fig, path: Path, rect: Optional[Tuple[float, float, float, float]] = None) -> Path:
+    """Lay out (inside ``rect``, figure fractions, when given), write (creating folders) and close a
+    figure; returns the path."""
+    fig.tight_layout(rect=rect)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=DPI)
@@ -51,23 +79,90 @@ def _bev_extent(x_range: Tuple[float, float], y_range: Tuple[float, float]) -> T
     return (y_range[0], y_range[1], x_range[0], x_range[1])
 
 
-def show_bev(ax, image: np.ndarray, x_range=(-32.0, 32.0), y_range=(-32.0, 32.0), **kwargs) -> None:
-    """Draw an (H, W) BEV array with forward up and left left, in metres."""
-    ax.imshow(image, origin="lower", extent=_bev_extent(x_range, y_range), **kwargs)
+def show_bev(ax, image: np.ndarray, x_range=(-32.0, 32.0), y_range=(-32.0, 32.0), **kwargs):
+    """Draw an (H, W) BEV array with forward up and left left, in metres; returns the image artist."""
+    artist = ax.imshow(image, origin="lower", extent=_bev_extent(x_range, y_range), **kwargs)
     ax.set_xlim(y_range[1], y_range[0])  # +y (left) on the left
-    ax.set_xlabel("y [m] (left +)")
-    ax.set_ylabel("x [m] (forward +)")
+    ax.set_xlabel("y [m] (left +)", fontsize=FONT_SIZE)
+    ax.set_ylabel("x [m] (forward +)", fontsize=FONT_SIZE)
+    ax.tick_params(which="both", labelsize=FONT_SIZE)
+    return artist
 
 
-def save_pillar_channels(
+def set_bev_view(ax, x_range: Tuple[float, float], y_range: Tuple[float, float]) -> None:
+    """Show ``x_range`` (vertical, forward up) by ``y_range`` (horizontal, left on the left) in metres."""
+    ax.set_xlim(y_range[1], y_range[0])
+    ax.set_ylim(*x_range)
+
+
+def view_ranges(x_range: Tuple[float, float], y_range: Tuple[float, float], *trajectories: Any,
+                margin: float = VIEW_MARGIN_M) -> Tuple[Tuple[float, float], Tuple[float, float]]:
+    """(x, y) ranges (m) that hold the map extent and every waypoint of ``trajectories``.
+
+    A panel is widened to its plans rather than clipping them: a mode or plan running past the map
+    (a 4 s plan at 12 m/s reaches 48 m, the BEV target stops at 32 m) is what the picture must show,
+    and a clip marker would hide how far it went. Each trajectory is (..., P, >=2) ego-frame metres
+    or None; non-finite waypoints are ignored.
+    """
+    points = [np.asarray(t, np.float64)[..., :2].reshape(-1, 2) for t in trajectories if t is not None]
+    points = np.concatenate(points + [np.zeros((1, 2))])  # the ego marker at the origin
+    points = points[np.all(np.isfinite(points), axis=1)]
+    x_low, x_high = min(x_range[0], points[:, 0].min() - margin), max(x_range[1], points[:, 0].max() + margin)
+    y_low, y_high = min(y_range[0], points[:, 1].min() - margin), max(y_range[1], points[:, 1].max() + margin)
+    return (float(x_low), float(x_high)), (float(y_low), float(y_high))
+
+
+def pillar_channel_label(name: str, pillar_config: Any = None, normalised: bool = True) -> str:
+    """What a pillar channel's colour bar shows: the channel, its unit and its normalisation.
+
+    :param pillar_config: the ``features.pillars.PillarConfig`` the map was built with (None: only
+        the name is known, so the label says the values are drawn as the network gets them).
+    :param normalised: whether the builder divided the channels by their scales
+        (``FeatureConfig.normalize_lidar``).
+    """
+    if pillar_config is None:
+        return f"{name} (as fed to the network)"
+    from navsim_gmf.features.pillars import pillar_channel_scales
+
+    if name in PILLAR_HISTOGRAM_CHANNELS:
+        return f"{name}: points / {int(pillar_config.hist_max_per_pixel)} (clipped at 1)"
+    if name in PILLAR_RATIO_CHANNELS:
+        return f"{name} (ratio in [0, 1])"
+    unit = PILLAR_CHANNEL_UNITS.get(name, "")
+    if not normalised:
+        return f"{name} [{unit}]" if unit else f"{name} (raw)"
+    scale = float(pillar_channel_scales(pillar_config)[list(pillar_config.channel_names).index(name)])
+    # "max_z / 8 m": the value drawn is the channel divided by its scale (normalize_pillar_features).
+    return f"{name} / {scale:.{SCALE_DIGITS}g} {unit}".rstrip()
+
+
+def _colour_limits(channel: np.ndarray, occupied: np.ndarray) -> Tuple[float, float]:
+    values = channel[occupied]
+    low, high = np.percentile(values, [LOW_PERCENTILE, HIGH_PERCENTILE]) if values.size else (0.0, 1.0)
+    return float(low), float(max(high, low + MIN_COLOUR_RANGE))
+
+
+def add_colorbar(fig, artist, ax, label: str):
+    """A colour bar beside ``ax`` for ``artist``, labelled with what the colours mean; returns it."""
+    colorbar = fig.colorbar(artist, ax=ax, fraction=COLORBAR_FRACTION, pad=COLORBAR_PAD)
+    colorbar.set_label(label, fontsize=FONT_SIZE)
+    colorbar.ax.tick_params(which="both", labelsize=FONT_SIZE)
+    return colorbar
+
+
+def pillar_channels_figure(
     features: np.ndarray,
     channel_names: Sequence[str],
-    path: Path,
     x_range=(-32.0, 32.0),
     y_range=(-32.0, 32.0),
     title: Optional[str] = None,
-) -> Path:
-    """One panel per channel of a (C, H, W) pillar map; empty cells are shown blank."""
+    pillar_config: Any = None,
+    normalised: bool = True,
+):
+    """One panel per channel of a (C, H, W) pillar map, each with its colour bar; empty cells blank.
+
+    ``pillar_config`` / ``normalised`` label the colour bars (:func:`pillar_channel_label`).
+    """
     features = np.asarray(features)
     if features.ndim != 3 or features.shape[0] != len(channel_names):
         raise ValueError(f"features shape {features.shape} does not match {len(channel_names)} channel names")
@@ -80,17 +175,29 @@ def save_pillar_channels(
             ax.axis("off")
             continue
         channel = features[index]
-        values = channel[occupied]
-        low, high = (np.percentile(values, [LOW_PERCENTILE, HIGH_PERCENTILE]) if values.size else (0.0, 1.0))
+        low, high = _colour_limits(channel, occupied)
         masked = np.ma.masked_where(~occupied, channel)
-        show_bev(ax, masked, x_range, y_range, cmap="viridis", vmin=low, vmax=max(high, low + 1e-6))
-        ax.set_title(f"f{index + 1} {channel_names[index]}", fontsize=8)
-        ax.tick_params(labelsize=6)
-        ax.xaxis.label.set_size(6)
-        ax.yaxis.label.set_size(6)
+        image = show_bev(ax, masked, x_range, y_range, cmap=PILLAR_COLOUR_MAP, vmin=low, vmax=high)
+        ax.set_title(f"f{index + 1} {channel_names[index]}", fontsize=TITLE_FONT_SIZE)
+        add_colorbar(fig, image, ax, pillar_channel_label(channel_names[index], pillar_config, normalised))
     if title:
-        fig.suptitle(title)
-    return save_figure(fig, path)
+        fig.suptitle(title, fontsize=SUPTITLE_FONT_SIZE)
+    return fig
+
+
+def save_pillar_channels(
+    features: np.ndarray,
+    channel_names: Sequence[str],
+    path: Path,
+    x_range=(-32.0, 32.0),
+    y_range=(-32.0, 32.0),
+    title: Optional[str] = None,
+    pillar_config: Any = None,
+    normalised: bool = True,
+) -> Path:
+    """Write :func:`pillar_channels_figure` to ``path``."""
+    return save_figure(pillar_channels_figure(features, channel_names, x_range, y_range, title, pillar_config,
+                                              normalised), path)
 
 
 def plot_trajectories(
@@ -100,23 +207,40 @@ def plot_trajectories(
     modes: Optional[np.ndarray] = None,
     mode_scores: Optional[np.ndarray] = None,
     anchors: Optional[np.ndarray] = None,
-) -> None:
+) -> List[str]:
     """Overlay (N, >=2) ego-frame trajectories on a BEV axis drawn by :func:`show_bev`.
 
-    ``modes`` (K, N, >=2) are drawn with opacity by their (sigmoid) score.
+    ``modes`` (K, N, >=2) are drawn with opacity by their (sigmoid) score. Each kind is labelled once
+    (``TRAJECTORY_LABELS``) for a legend. Returns the kinds drawn ("anchor", "mode", "gt", "pred").
     """
-    if anchors is not None:
-        for anchor in np.asarray(anchors):
-            ax.plot(anchor[:, 1], anchor[:, 0], color=TRAJECTORY_COLOURS["anchor"], lw=0.6, zorder=2)
-    if modes is not None:
+    drawn: List[str] = []
+    if anchors is not None and len(anchors):
+        for index, anchor in enumerate(np.asarray(anchors)):
+            ax.plot(anchor[:, 1], anchor[:, 0], color=TRAJECTORY_COLOURS["anchor"], lw=0.6, zorder=2,
+                    label=TRAJECTORY_LABELS["anchor"] if index == 0 else None)
+        drawn.append("anchor")
+    if modes is not None and len(modes):
         scores = np.ones(len(modes)) if mode_scores is None else 1.0 / (1.0 + np.exp(-np.asarray(mode_scores)))
-        for mode, score in zip(np.asarray(modes), scores):
-            ax.plot(mode[:, 1], mode[:, 0], color=TRAJECTORY_COLOURS["mode"], lw=0.8, alpha=float(0.15 + 0.85 * score), zorder=3)
+        for index, (mode, score) in enumerate(zip(np.asarray(modes), scores)):
+            ax.plot(mode[:, 1], mode[:, 0], color=TRAJECTORY_COLOURS["mode"], lw=0.8, zorder=3,
+                    alpha=float(MIN_MODE_OPACITY + (1.0 - MIN_MODE_OPACITY) * score),
+                    label=TRAJECTORY_LABELS["mode"] if index == 0 else None)
+        drawn.append("mode")
     for name, trajectory in (("gt", ground_truth), ("pred", predicted)):
         if trajectory is not None:
             trajectory = np.asarray(trajectory)
-            ax.plot(trajectory[:, 1], trajectory[:, 0], "-o", ms=2.5, lw=1.6, color=TRAJECTORY_COLOURS[name], label=name, zorder=4)
+            ax.plot(trajectory[:, 1], trajectory[:, 0], "-o", ms=2.5, lw=1.6, color=TRAJECTORY_COLOURS[name],
+                    label=TRAJECTORY_LABELS[name], zorder=4)
+            drawn.append(name)
     ax.plot([0.0], [0.0], marker="^", color="k", ms=6, zorder=5)
+    return drawn
+
+
+def legend_if_labelled(ax, **kwargs):
+    """``ax.legend(**kwargs)`` when something labelled is drawn on ``ax``; otherwise no legend
+    (matplotlib would warn "No artists with labels found to put in legend")."""
+    handles, _ = ax.get_legend_handles_labels()
+    return ax.legend(**kwargs) if handles else None
 
 
 # --------------------------------------------------------------------------------------------------
@@ -278,16 +402,27 @@ def densify_trajectory(trajectory: np.ndarray, samples_per_segment: int = 8) -> 
 # --------------------------------------------------------------------------------------------------
 # The per-sample figure
 # --------------------------------------------------------------------------------------------------
-# Colours of the BEV semantic classes (features/targets.py BEV_CLASS_NAMES order).
+# Colours of the BEV semantic classes, in features/targets.py's BEV_CLASS_NAMES order.
 BEV_CLASS_COLOURS = ("#ffffff", "#9e9e9e", "#d9c9a3", "#ffd54f", "#8d6e63", "#1565c0", "#e53935")
+# The legend's names of those classes: targets.BEV_CLASS_NAMES, repeated because that module reaches
+# navsim_api and the drawing code must not (tests/test_import_rooms.py); tests/test_visualization.py
+# checks that the two agree.
+BEV_CLASS_LABELS = ("background", "road", "walkways", "centerline", "static_objects", "vehicles", "pedestrians")
+# Edge of the legend's class patches: the white background class must show on a white figure.
+LEGEND_PATCH_EDGE = "#606060"
 # The BEV semantic target covers the front half of the LiDAR square (targets.py).
 BEV_TARGET_X_RANGE = (0.0, 32.0)
 LIDAR_RANGE = (-32.0, 32.0)
-# The pillar channel shown under the trajectories in the summary figure: max_z shows boxes and kerbs.
+# The pillar channel shown under the trajectories in the summary figure: max_z shows boxes and kerbs;
+# the histogram kinds have no max_z, their last channel ("above_split") shows the same obstacles.
+SUMMARY_PILLAR_CHANNEL_NAME = "max_z"
+# Without a PillarConfig: the index of max_z in the 14-D / 8-D layouts.
 SUMMARY_PILLAR_CHANNEL = 2
 FIGURE_HEIGHT_INCHES = 7.0
 FIGURE_WIDTH_INCHES = 13.0
 MAX_LISTED_MODES = 5
+# Axes labels (Axes.get_label) of the summary figure's panels, for tests and callers.
+CAMERA_PANEL, LIDAR_PANEL, BEV_PANEL, TEXT_PANEL = "camera", "lidar", "bev", "text"
 
 
 def to_numpy(value: Any) -> Optional[np.ndarray]:
@@ -347,8 +482,33 @@ def camera_image_hwc(camera_feature: np.ndarray) -> np.ndarray:
     return np.clip(image, 0.0, 1.0)
 
 
-def save_sample_figure(
-    path: Path,
+def _inferred_pillar_config(num_channels: int) -> Any:
+    # The pillar kind a (C, H, W) map of C channels comes from, when the caller gave no config.
+    from navsim_gmf.features.pillars import KIND_8D, KIND_14D, KIND_HISTOGRAM, PillarConfig
+
+    for config in (PillarConfig(kind=KIND_14D), PillarConfig(kind=KIND_8D), PillarConfig(kind=KIND_HISTOGRAM),
+                   PillarConfig(kind=KIND_HISTOGRAM, use_ground_plane=True)):
+        if config.num_channels == num_channels:
+            return config
+    return None
+
+
+def _summary_pillar_channel(num_channels: int, pillar_config: Any, normalised: bool) -> Tuple[int, str, str]:
+    """(channel index, channel name, colour-bar label) of the LiDAR panel of the summary figure."""
+    config = pillar_config if pillar_config is not None else _inferred_pillar_config(num_channels)
+    if config is None or config.num_channels != num_channels:
+        index = min(SUMMARY_PILLAR_CHANNEL, num_channels - 1)
+        return index, f"channel {index + 1}", f"channel {index + 1} (as fed to the network)"
+    names = list(config.channel_names)
+    index = names.index(SUMMARY_PILLAR_CHANNEL_NAME) if SUMMARY_PILLAR_CHANNEL_NAME in names else len(names) - 1
+    return index, names[index], pillar_channel_label(names[index], config, normalised)
+
+
+def _joined(parts: Sequence[str]) -> str:
+    return ", ".join(parts)
+
+
+def sample_figure(
     camera_feature: Any,
     lidar_feature: Any = None,
     bev_semantic: Any = None,
@@ -361,59 +521,109 @@ def save_sample_figure(
     camera_config: Any = None,
     lidar_range: Tuple[float, float] = LIDAR_RANGE,
     title: Optional[str] = None,
-) -> Path:
-    """One PNG: the stitched camera with projected trajectories (top), the LiDAR max-z pillars and the
-    BEV semantic map with anchors, every mode (opacity = score), the chosen and the GT trajectory (bottom).
-
-    Every argument but ``path`` and ``camera_feature`` may be None (that layer is left out).
-    Trajectories are (P, >=2) ego-frame metres; ``modes`` (K, P, >=2) with ``mode_scores`` (K,) logits.
-    """
+    pillar_config: Any = None,
+    lidar_normalised: bool = True,
+):
+    """The figure of :func:`save_sample_figure`, open (its panels are labelled ``CAMERA_PANEL``, ...)."""
     predicted, ground_truth = to_numpy(predicted), to_numpy(ground_truth)
     modes, mode_scores, anchors = to_numpy(modes), to_numpy(mode_scores), to_numpy(anchors)
     image = camera_image_hwc(camera_feature)
     fig = plt.figure(figsize=(FIGURE_WIDTH_INCHES, FIGURE_HEIGHT_INCHES))
     grid = fig.add_gridspec(2, 3, height_ratios=(1.0, 2.2))
-    ax_camera = fig.add_subplot(grid[0, :])
+    ax_camera = fig.add_subplot(grid[0, :], label=CAMERA_PANEL)
     ax_camera.imshow(image, interpolation="bilinear")
     ax_camera.set_xlim(-0.5, image.shape[1] - 0.5)
     ax_camera.set_ylim(image.shape[0] - 0.5, -0.5)
-    ax_camera.set_title("stitched cam_l0 | cam_f0 | cam_r0 with projected trajectories", fontsize=9)
     ax_camera.axis("off")
+    projected: List[str] = []
     if cameras is not None:
         for name, trajectory in (("gt", ground_truth), ("pred", predicted)):
             if trajectory is None:
                 continue
             pixels, visible = project_to_stitched(densify_trajectory(trajectory), cameras, camera_config)
             pixels[~visible] = np.nan  # NaNs break the drawn line where the trajectory leaves the view
-            ax_camera.plot(pixels[:, 0], pixels[:, 1], "-", lw=1.5, color=TRAJECTORY_COLOURS[name], label=name)
-        ax_camera.legend(loc="lower right", fontsize=7)
+            ax_camera.plot(pixels[:, 0], pixels[:, 1], "-", lw=1.5, color=TRAJECTORY_COLOURS[name],
+                           label=TRAJECTORY_LABELS[name])
+            projected.append(TRAJECTORY_LABELS[name])
+    camera_title = "stitched cam_l0 | cam_f0 | cam_r0"
+    if projected:
+        camera_title += " with the projected " + " and ".join(projected)
+    elif cameras is None and (predicted is not None or ground_truth is not None):
+        camera_title += " (no camera calibration: trajectories not projected)"
+    ax_camera.set_title(camera_title, fontsize=TITLE_FONT_SIZE)
+    legend_if_labelled(ax_camera, loc="lower right", fontsize=FONT_SIZE)
 
-    ax_lidar = fig.add_subplot(grid[1, 0])
+    # Both BEV panels are widened to every drawn trajectory (view_ranges says why).
+    drawn_trajectories = (predicted, ground_truth, modes, anchors)
+    ax_lidar = fig.add_subplot(grid[1, 0], label=LIDAR_PANEL)
+    lidar_title = "LiDAR pillars"
     if lidar_feature is not None:
         lidar = to_numpy(lidar_feature)
-        channel = lidar[min(SUMMARY_PILLAR_CHANNEL, lidar.shape[0] - 1)]
-        show_bev(ax_lidar, np.ma.masked_where(channel == 0, channel), lidar_range, lidar_range, cmap="viridis")
-    ax_lidar.set_title("LiDAR pillars (max z)", fontsize=9)
-    plot_trajectories(ax_lidar, predicted, ground_truth, None, None, anchors)
-    ax_lidar.set_xlim(lidar_range[1], lidar_range[0])
-    ax_lidar.set_ylim(*lidar_range)
+        index, name, label = _summary_pillar_channel(lidar.shape[0], pillar_config, lidar_normalised)
+        channel = lidar[index]
+        occupied = channel != 0
+        low, high = _colour_limits(channel, occupied)
+        artist = show_bev(ax_lidar, np.ma.masked_where(~occupied, channel), lidar_range, lidar_range,
+                          cmap=PILLAR_COLOUR_MAP, vmin=low, vmax=high)
+        add_colorbar(fig, artist, ax_lidar, label)
+        lidar_title += f" ({name})"
+    else:
+        lidar_title += " (none)"
+    lidar_drawn = plot_trajectories(ax_lidar, predicted, ground_truth, None, None, anchors)
+    lidar_title += "".join(f", {TRAJECTORY_LABELS[kind]}" for kind in lidar_drawn)
+    ax_lidar.set_title(lidar_title, fontsize=TITLE_FONT_SIZE)
+    set_bev_view(ax_lidar, *view_ranges(lidar_range, lidar_range, *drawn_trajectories))
+    ax_lidar.tick_params(which="both", labelsize=FONT_SIZE)
 
-    ax_bev = fig.add_subplot(grid[1, 1])
+    ax_bev = fig.add_subplot(grid[1, 1], label=BEV_PANEL)
+    layers: List[str] = []
     if bev_semantic is not None:
         show_bev(ax_bev, bev_semantic_rgb(to_numpy(bev_semantic)), BEV_TARGET_X_RANGE, LIDAR_RANGE)
-    ax_bev.set_title("BEV semantic map, anchors, modes, plan, GT", fontsize=9)
-    plot_trajectories(ax_bev, predicted, ground_truth, modes, mode_scores, anchors)
-    ax_bev.set_xlim(LIDAR_RANGE[1], LIDAR_RANGE[0])
-    ax_bev.set_ylim(-4.0, BEV_TARGET_X_RANGE[1] + 4.0)
-    ax_bev.legend(loc="lower right", fontsize=7)
+        layers.append("semantic target")
+    drawn = plot_trajectories(ax_bev, predicted, ground_truth, modes, mode_scores, anchors)
+    layers += [TRAJECTORY_LABELS[kind].split(" (")[0] for kind in drawn]
+    ax_bev.set_title("BEV: " + (_joined(layers) if layers else "nothing to draw"), fontsize=TITLE_FONT_SIZE)
+    set_bev_view(ax_bev, *view_ranges(BEV_TARGET_X_RANGE, LIDAR_RANGE, *drawn_trajectories))
+    ax_bev.set_xlabel("y [m] (left +)", fontsize=FONT_SIZE)
+    ax_bev.set_ylabel("x [m] (forward +)", fontsize=FONT_SIZE)
+    ax_bev.tick_params(which="both", labelsize=FONT_SIZE)
 
-    ax_text = fig.add_subplot(grid[1, 2])
+    # The legends go to the text panel, beside the BEV panel, so they cover no map and no plan.
+    ax_text = fig.add_subplot(grid[1, 2], label=TEXT_PANEL)
     ax_text.axis("off")
     ax_text.text(0.0, 1.0, _mode_summary(predicted, ground_truth, modes, mode_scores), va="top",
-                 family="monospace", fontsize=8, transform=ax_text.transAxes)
+                 family="monospace", fontsize=FONT_SIZE, transform=ax_text.transAxes)
+    handles, labels = ax_bev.get_legend_handles_labels()
+    if handles:
+        trajectories = ax_text.legend(handles, labels, loc="center left", fontsize=FONT_SIZE, title="trajectories",
+                                      title_fontsize=FONT_SIZE, frameon=False)
+        ax_text.add_artist(trajectories)  # a second legend call would replace it otherwise
+    if bev_semantic is not None:
+        ax_text.legend(handles=bev_class_legend_handles(), loc="lower left", fontsize=FONT_SIZE,
+                       title="BEV semantic classes", title_fontsize=FONT_SIZE, frameon=False)
     if title:
-        fig.suptitle(title, fontsize=10)
-    return save_figure(fig, path)
+        fig.suptitle(title, fontsize=SUPTITLE_FONT_SIZE)
+    return fig
+
+
+def bev_class_legend_handles() -> List[Patch]:
+    """One patch per BEV semantic class, in its colour, named as targets.BEV_CLASS_NAMES."""
+    return [Patch(facecolor=colour, edgecolor=LEGEND_PATCH_EDGE, label=name)
+            for name, colour in zip(BEV_CLASS_LABELS, BEV_CLASS_COLOURS)]
+
+
+def save_sample_figure(path: Path, camera_feature: Any, *layers: Any, **named_layers: Any) -> Path:
+    """One PNG of :func:`sample_figure` (same arguments after ``path``): the stitched camera with
+    projected trajectories (top), the LiDAR max-z pillars and the BEV semantic map with anchors, every
+    mode (opacity = score), the chosen and the GT trajectory (bottom), the top-scoring modes and the
+    BEV class legend (right).
+
+    Every argument but ``path`` and ``camera_feature`` may be None (that layer is left out, and the
+    panel titles name only what is drawn). Trajectories are (P, >=2) ego-frame metres; ``modes``
+    (K, P, >=2) with ``mode_scores`` (K,) logits. ``pillar_config`` (the map's PillarConfig; default:
+    inferred from the channel count) and ``lidar_normalised`` label the LiDAR colour bar.
+    """
+    return save_figure(sample_figure(camera_feature, *layers, **named_layers), path)
 
 
 def _mode_summary(predicted, ground_truth, modes, mode_scores) -> str:
@@ -431,34 +641,99 @@ def _mode_summary(predicted, ground_truth, modes, mode_scores) -> str:
     return "\n".join(lines) or "no trajectories"
 
 
-def save_loss_curves(path: Path, histories: Dict[str, Dict[str, Sequence[float]]], title: str = "training loss") -> Path:
-    """Loss curves: ``histories[run][component]`` lists one value per step (total = "loss")."""
+# --------------------------------------------------------------------------------------------------
+# Loss curves
+# --------------------------------------------------------------------------------------------------
+# The weighted total among the logged losses (the demo's history and the agent's compute_loss).
+TOTAL_LOSS_NAME = "loss"
+RUNNING_MEAN_WINDOW = 10
+RAW_LINE_WIDTH, RAW_ALPHA, MEAN_LINE_WIDTH = 0.6, 0.35, 1.4
+LOSS_PANEL_WIDTH_FACTOR = 1.4  # loss panels are wider than the square BEV ones
+# Height (inches) kept under the panels for the figure's legend.
+LOSS_LEGEND_BAND_INCHES = 0.35
+STOP_LINE_STYLE = "--"
+STOP_TEXT_HEIGHT = 0.03  # axes fraction
+
+
+def loss_curves_figure(
+    histories: Dict[str, Dict[str, Sequence[float]]],
+    title: str = "training loss",
+    step_budgets: Optional[Mapping[str, int]] = None,
+    weights: Optional[Mapping[str, float]] = None,
+):
+    """The figure of :func:`save_loss_curves`, open."""
     components = sorted({name for history in histories.values() for name in history})
     if not components:
         raise ValueError("save_loss_curves needs at least one loss history")
+    if TOTAL_LOSS_NAME in components:  # the total first: it is what the optimiser sees
+        components.remove(TOTAL_LOSS_NAME)
+        components.insert(0, TOTAL_LOSS_NAME)
     columns = min(len(components), MAX_PANEL_COLUMNS)
     rows = math.ceil(len(components) / columns)
-    fig, axes = plt.subplots(rows, columns, figsize=(PANEL_SIZE_INCHES * 1.4 * columns, PANEL_SIZE_INCHES * rows),
+    height = PANEL_SIZE_INCHES * rows + LOSS_LEGEND_BAND_INCHES
+    fig, axes = plt.subplots(rows, columns, figsize=(PANEL_SIZE_INCHES * LOSS_PANEL_WIDTH_FACTOR * columns, height),
                              squeeze=False)
+    colours = {run: f"C{index}" for index, run in enumerate(histories)}
+    logged = {run: max((len(values) for values in history.values()), default=0) for run, history in histories.items()}
+    stopped = {run: steps for run, steps in logged.items()
+               if step_budgets is not None and run in step_budgets and steps < int(step_budgets[run])}
     for ax, component in zip(axes.flat, components):
         for run, history in histories.items():
             values = np.asarray(history.get(component, []), np.float64)
             if values.size:
-                ax.plot(np.arange(1, values.size + 1), values, lw=0.6, alpha=0.35)
-                ax.plot(np.arange(1, values.size + 1), _running_mean(values), lw=1.4, label=run,
-                        color=ax.lines[-1].get_color())
-        ax.set_title(component, fontsize=8)
-        ax.set_xlabel("step", fontsize=7)
-        ax.set_yscale("log" if np.all([np.all(np.asarray(h.get(component, [1.0])) > 0) for h in histories.values()]) else "linear")
-        ax.tick_params(labelsize=6)
-        ax.legend(fontsize=6)
+                steps = np.arange(1, values.size + 1)
+                ax.plot(steps, values, lw=RAW_LINE_WIDTH, alpha=RAW_ALPHA, color=colours[run])
+                ax.plot(steps, _running_mean(values), lw=MEAN_LINE_WIDTH, color=colours[run])
+        for run, step in stopped.items():
+            ax.axvline(step, ls=STOP_LINE_STYLE, lw=1.0, color=colours[run])
+            if component == components[0]:
+                # At the bottom, left of the line: a falling loss leaves that corner empty.
+                ax.text(step, STOP_TEXT_HEIGHT, f"stopped at step {step} ", transform=ax.get_xaxis_transform(),
+                        rotation=90, ha="right", va="bottom", fontsize=FONT_SIZE, color=colours[run], clip_on=True)
+        if component == TOTAL_LOSS_NAME:
+            ax.set_title(f"{component}: the weighted total", fontsize=TITLE_FONT_SIZE)
+            ax.set_ylabel("weighted total loss", fontsize=FONT_SIZE)
+        else:
+            weight = None if weights is None else weights.get(component)
+            ax.set_title(component + ("" if weight is None else f" (x {weight:g} in the total)"),
+                         fontsize=TITLE_FONT_SIZE)
+            ax.set_ylabel("unweighted loss part", fontsize=FONT_SIZE)
+        ax.set_xlabel("step", fontsize=FONT_SIZE)
+        positive = all(np.all(np.asarray(h.get(component, [1.0])) > 0) for h in histories.values())
+        ax.set_yscale("log" if positive else "linear")
+        ax.tick_params(which="both", labelsize=FONT_SIZE)
     for ax in list(axes.flat)[len(components):]:
         ax.axis("off")
-    fig.suptitle(title)
-    return save_figure(fig, path)
+    handles = [Line2D([], [], color=colours[run], lw=MEAN_LINE_WIDTH, label=run) for run in histories]
+    handles += [Line2D([], [], color="grey", lw=RAW_LINE_WIDTH, alpha=RAW_ALPHA * 2, label="raw, per step"),
+                Line2D([], [], color="grey", lw=MEAN_LINE_WIDTH, label=f"running mean ({RUNNING_MEAN_WINDOW} steps)")]
+    handles += [Line2D([], [], color=colours[run], ls=STOP_LINE_STYLE, lw=1.0,
+                       label=f"{run}: stopped at step {step} of {int(step_budgets[run])} (time cap)")
+                for run, step in stopped.items()]
+    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), MAX_PANEL_COLUMNS), fontsize=FONT_SIZE,
+               frameon=False)
+    fig.suptitle(title, fontsize=SUPTITLE_FONT_SIZE)
+    return fig
 
 
-RUNNING_MEAN_WINDOW = 10
+def save_loss_curves(
+    path: Path,
+    histories: Dict[str, Dict[str, Sequence[float]]],
+    title: str = "training loss",
+    step_budgets: Optional[Mapping[str, int]] = None,
+    weights: Optional[Mapping[str, float]] = None,
+) -> Path:
+    """Loss curves: ``histories[run][component]`` lists one value per step (the total is "loss").
+
+    The total is the weighted sum the optimiser minimises; the other components are the unweighted
+    parts (``losses.compute_losses``), so each panel's axis says which it is, and ``weights``
+    (component -> its factor in the total) adds the factor to a panel's title. ``step_budgets`` (run ->
+    the steps it was meant to train) marks a run that stopped early with a dashed line at its last
+    step and a legend entry "stopped at step N of B".
+    """
+    fig = loss_curves_figure(histories, title, step_budgets, weights)
+    # The panels are laid out above the band that holds the figure's legend.
+    return save_figure(fig, path, rect=(0.0, LOSS_LEGEND_BAND_INCHES / fig.get_figheight(), 1.0, 1.0))
 
 
 def _running_mean(values: np.ndarray, window: int = RUNNING_MEAN_WINDOW) -> np.ndarray:

@@ -123,3 +123,29 @@ def test_visualization_callback_in_a_lightning_run(tmp_path):
 def _loader(batches):
     # Pre-batched (features, targets) pairs, as NAVSIM's dataloader yields them.
     return torch.utils.data.DataLoader(batches, batch_size=None)
+
+
+def test_visualization_callback_pictures_draw_no_empty_legend(tmp_path, monkeypatch):
+    import warnings
+
+    from navsim_gmf import visualization as viz
+
+    figures = []
+    original = viz.sample_figure
+
+    def keep(*args, **kwargs):
+        figures.append(original(*args, **kwargs))
+        return figures[-1]
+
+    monkeypatch.setattr(viz, "sample_figure", keep)
+    callback = VisualizationCallback(out_dir=tmp_path)
+    with warnings.catch_warnings():
+        # A batch has no camera calibration: the camera panel has no trajectory, so no legend (matplotlib
+        # warns "No artists with labels found to put in legend" for an empty one).
+        warnings.simplefilter("error")
+        paths = callback.draw(SimpleNamespace(agent=FakeAgent()), _batch(), tmp_path, epoch=0)
+    assert len(paths) == BATCH == len(figures)
+    camera = [ax for ax in figures[0].axes if ax.get_label() == viz.CAMERA_PANEL][0]
+    assert camera.get_legend() is None and "not projected" in camera.get_title()
+    # The LiDAR panel's colour bar names the channel drawn (14 channels: the 14-D pillars' max_z).
+    assert [ax.get_ylabel() for ax in figures[0].axes if ax.get_label() == "<colorbar>"] == ["max_z / 8 m"]

@@ -88,8 +88,17 @@ def test_format_table_lists_every_method():
     assert table.count("\n") == 3 and "| a | 0.500 | 1.000 | 1.500 | 2.000 | 1.250 | 0.000 | 0.250 |" in table
 
 
-def test_quick_demo_end_to_end(tmp_path):
+def test_quick_demo_end_to_end(tmp_path, capfd):
     assert demo.demo_main(["--quick", "--out", str(tmp_path)]) == 0
+    # capfd is no terminal, like a redirected log: plain progress lines from every process (the
+    # training and generation children included), without carriage returns or cursor escapes.
+    out = capfd.readouterr().out
+    assert not any(escape in out for escape in ESCAPES)
+    steps = demo.QUICK_OVERRIDES["steps"]
+    for variant in ("gmf", "sa"):
+        assert f"[demo] train {variant}: {steps}/{steps} steps (100%)" in out
+    assert "[synth] demo_train0: log 1/1 written" in out and "[synth] demo_heldout: log 1/1 written" in out
+    assert "[demo] features (held-out): " in out and "[demo] evaluating " in out and "[demo] pictures: " in out
     report = tmp_path / "report"
     for name in ("metrics.json", "metrics.md", "loss_curves.png", "anchors.npy", "gmf.pt", "sa.pt",
                  "sample0_gmf.png", "sample0_sa.png", "sample0_pillars.png", "gmf.config.json"):
@@ -122,3 +131,56 @@ def test_demo_lr_follows_the_cosine_schedule_over_the_step_budget():
     assert lrs[0] < lrs[8] < lrs[9] == lrs[10] == pytest.approx(1e-3)  # linear warm-up to the peak
     assert lrs[-1] == pytest.approx(1e-4)  # decays to lr * min_lr_fraction at the end of the budget
     assert all(a >= b for a, b in zip(lrs[10:], lrs[11:]))
+
+
+# --------------------------------------------------------------------------------------------------
+# Progress output: plain lines in a log, a bar on a terminal
+# --------------------------------------------------------------------------------------------------
+ESCAPES = ("\r", "\x1b")
+
+
+def test_progress_prints_plain_lines_when_not_a_terminal():
+    import io
+
+    from navsim_gmf.tools.tables import Progress
+
+    stream = io.StringIO()  # not a terminal, as a redirected log
+    # No time-based lines (infinite interval): exactly one line per 10 % of the total.
+    with Progress(100, "[demo] train gmf", stream=stream, unit="steps", line_interval_s=math.inf) as progress:
+        for step in range(100):
+            progress.update(1, loss=f"{100 - step:.1f}")
+    text = stream.getvalue()
+    assert not any(escape in text for escape in ESCAPES)
+    lines = text.splitlines()
+    assert [line.split(": ")[1].split(" ")[0] for line in lines] == [f"{n}/100" for n in range(10, 101, 10)]
+    assert lines[-1].startswith("[demo] train gmf: 100/100 steps (100%), ") and lines[-1].endswith(", loss 1.0")
+
+
+def test_progress_says_where_an_early_stop_left_off_and_can_print_every_update():
+    import io
+
+    from navsim_gmf.tools.tables import Progress
+
+    stream = io.StringIO()
+    progress = Progress(100, "run", stream=stream, line_interval_s=math.inf)
+    for _ in range(35):
+        progress.update()
+    progress.close()
+    progress.close()  # idempotent
+    assert [line.split(" ")[1] for line in stream.getvalue().splitlines()] == ["10/100", "20/100", "30/100", "35/100"]
+    every = io.StringIO()
+    with Progress(3, "logs", stream=every, line_percent=0, line_interval_s=math.inf) as progress:
+        for _ in range(3):
+            progress.update()
+    assert len(every.getvalue().splitlines()) == 3
+
+
+def test_progress_draws_a_bar_on_a_terminal():
+    import io
+
+    from navsim_gmf.tools.tables import Progress
+
+    stream = io.StringIO()
+    with Progress(4, "bar", stream=stream, position=1, terminal=True) as progress:
+        progress.update(4)
+    assert "\r" in stream.getvalue() or "\x1b" in stream.getvalue()  # tqdm redraws in place

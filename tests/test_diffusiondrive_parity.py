@@ -12,6 +12,7 @@ train-mode loss; our histogram builders must give its features.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 
 import numpy as np
 import pytest
@@ -27,6 +28,7 @@ from navsim_gmf.tools.ablations import DIFFUSIONDRIVE_ROW, ablation_config  # no
 from navsim_gmf.agent import GMFDriveAgent  # noqa: E402
 from navsim_gmf.checkpoint import convert_state_dict, import_checkpoint  # noqa: E402
 from navsim_gmf.features.builders import GMFFeatureBuilder  # noqa: E402
+from navsim_gmf.features.storage import decode_features, transfuser_layout  # noqa: E402
 
 pytestmark = pytest.mark.diffusiondrive
 
@@ -237,10 +239,16 @@ def test_histogram_builders_give_diffusiondrives_features(diffusiondrive):
     config, _ = diffusiondrive
     agent_input = _agent_input()
     theirs = dd_features.TransfuserFeatureBuilder(config).compute_features(agent_input)
-    ours = GMFFeatureBuilder(ablation_config(DIFFUSIONDRIVE_ROW).features).compute_features(agent_input)
+    features = ablation_config(DIFFUSIONDRIVE_ROW).features
+    layout = dataclasses.replace(features, storage=transfuser_layout())
+    ours = GMFFeatureBuilder(layout).compute_features(agent_input)
     assert set(ours) == set(theirs)
     for key in theirs:
         np.testing.assert_array_equal(ours[key].numpy(), theirs[key].numpy(), err_msg=key)
+    # The default cache storage decodes to the same camera and to float16-rounded LiDAR.
+    stored = decode_features(GMFFeatureBuilder(features).compute_features(agent_input))
+    np.testing.assert_array_equal(stored["camera_feature"].numpy(), theirs["camera_feature"].numpy())
+    np.testing.assert_array_equal(stored["lidar_feature"].numpy(), theirs["lidar_feature"].numpy().astype(np.float16))
 
 
 def test_seeded_training_pass_with_dropout_draws_diffusiondrives_masks(diffusiondrive):

@@ -11,7 +11,7 @@ Thresholds, calibrated on DiffusionDrive's own code in the same setting (its V2T
 transfuser_loss as released, only the widths it hard-codes patched to these sizes; the script checks
 by converting its weights that it is the same network as ours, outputs equal to 2e-6):
 
-    PYTHONPATH=$PWD:/path/to/DiffusionDrive python benchmarks/calibrate_memorisation.py --setting ci --seed s
+    PYTHONPATH=$PWD:/path/to/DiffusionDrive python benchmarks/calibrate_diffusiondrive.py --setting ci --seed s
 
     DiffusionDrive, seeds 0 / 1 / 2: chosen plan L2 2.24 / 1.04 / 1.02 m, best mode 0.97 / 0.98 /
     0.99 m, winner match 0.85 / 0.825 / 0.775 (nearest anchor: 2.82 m).

@@ -199,3 +199,19 @@ def test_histogram_kind_stores_like_transfuser_when_asked():
     features = GMFFeatureBuilder(config).compute_features(_agent_input())
     assert {value.dtype for value in features.values()} == {torch.float32}
     assert {type(value) for value in features.values()} == {torch.Tensor}
+
+
+def test_compact_features_load_through_the_restricted_unpickler_with_their_decoders():
+    import io
+
+    from navsim_gmf.common.safe_pickle import UnsafePickleError, safe_load
+    from navsim_gmf.features.storage import PICKLE_DECODERS
+
+    config = FeatureConfig(camera=SMALL_CAMERA, pillars=SMALL_PILLARS)
+    features = GMFFeatureBuilder(config).compute_features(_agent_input())
+    blob = pickle.dumps(features)
+    loaded = safe_load(io.BytesIO(blob), records=PICKLE_DECODERS)
+    for key, value in features.items():
+        assert type(loaded[key]) is torch.Tensor and torch.equal(loaded[key], value), key
+    with pytest.raises(UnsafePickleError, match="decode_webp"):
+        safe_load(io.BytesIO(blob))

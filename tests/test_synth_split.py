@@ -212,7 +212,14 @@ def test_synth_main_writes_a_split(tmp_path, capsys):
     assert synth_main(["--out", str(tmp_path), "--logs", "1", "--frames", "2", "--no-cameras", "--no-lidar",
                        "--no-maps"]) == 0
     assert (tmp_path / "navsim_logs" / "mini" / "synth-mini-0000.pkl").is_file()
-    assert "NUPLAN_MAPS_ROOT" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "NUPLAN_MAPS_ROOT" in out
+    # A plain progress line per log written (a redirected log gets no carriage returns or escapes).
+    assert "[synth] mini: log 1/1 written (synth-mini-0000, 2 frames)" in out
+    assert "\r" not in out and "\x1b" not in out
+    assert synth_main(["--out", str(tmp_path), "--split", "quiet", "--logs", "1", "--frames", "2", "--no-cameras",
+                       "--no-lidar", "--no-maps", "--quiet"]) == 0
+    assert "[synth]" not in capsys.readouterr().out
 
 
 NAVSIM_SCRIPT = r'''

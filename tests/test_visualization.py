@@ -167,17 +167,30 @@ def tiny_split(tmp_path_factory):
     return root
 
 
-def test_visualize_main_with_and_without_checkpoint(tiny_split, tmp_path):
+def test_visualize_main_with_and_without_checkpoint(tiny_split, tmp_path, monkeypatch):
     import torch
 
     from navsim_gmf.agent import GMFDriveAgent
     from navsim_gmf.tools.presets import preset
     from navsim_gmf.tools.synth.reader import SynthSceneLoader
 
+    drawn = []  # what each summary figure was asked to draw, and its title
+    original = viz.save_sample_figure
+
+    def recording(path, *args, **kwargs):
+        names = ("camera", "lidar", "bev", "predicted", "ground_truth", "modes", "mode_scores", "anchors")
+        drawn.append({**dict(zip(names, args)), **kwargs})
+        return original(path, *args, **kwargs)
+
+    monkeypatch.setattr(viz, "save_sample_figure", recording)
     token = SynthSceneLoader(tiny_split, "tiny").tokens[0]
     out = tmp_path / "plain.png"
     assert visualize.visualize_main(["--data", str(tiny_split), "--split", "tiny", "--token", token, "--out", str(out)]) == 0
     assert out.is_file() and (tmp_path / "plain_pillars.png").is_file()
+    # Without a checkpoint the title says so and names neither modes nor a plan, and none is drawn.
+    title = drawn[-1]["title"]
+    assert token in title and "no checkpoint" in title and "mode" not in title and "plan" not in title
+    assert drawn[-1]["predicted"] is None and drawn[-1]["modes"] is None
 
     overrides = preset("small_cpu")
     overrides["use_builtin_anchors"] = True
@@ -187,5 +200,189 @@ def test_visualize_main_with_and_without_checkpoint(tiny_split, tmp_path):
     assert visualize.visualize_main(["--data", str(tiny_split), "--split", "tiny", "--token", token,
                                "--checkpoint", str(checkpoint), "--out", str(out)]) == 0
     assert _png_size(out) == _png_size(tmp_path / "plain.png")
+    assert "plan, modes and anchors of the checkpoint" in drawn[-1]["title"] and drawn[-1]["modes"] is not None
     with pytest.raises(SystemExit):
         visualize.visualize_main(["--data", str(tiny_split), "--split", "tiny", "--token", "nope"])
+
+
+def test_scene_titles_name_what_is_drawn():
+    assert visualize.scene_title("abc", False, True) == "scene abc: inputs, GT and anchors (no checkpoint)"
+    assert visualize.scene_title("abc", False, False) == "scene abc: inputs, GT (no checkpoint)"
+    assert "plan" in visualize.scene_title("abc", True, True) and "no checkpoint" not in visualize.scene_title("abc", True, True)
+
+
+# --------------------------------------------------------------------------------------------------
+# What the figures show: legends, colour bars, axis ranges, labels (read from the artists, not pixels)
+# --------------------------------------------------------------------------------------------------
+COLORBAR_AXES_LABEL = "<colorbar>"  # matplotlib's label of a colour bar's axes
+
+
+def _panel(fig, label):
+    (ax,) = [ax for ax in fig.axes if ax.get_label() == label]
+    return ax
+
+
+def _colorbars(fig):
+    return [ax for ax in fig.axes if ax.get_label() == COLORBAR_AXES_LABEL]
+
+
+def _long_plan():
+    # A 4 s plan at 12 m/s veering left: it ends 48 m ahead and 9 m left, past the 32 m BEV target.
+    t = np.arange(1, 9) * 0.5
+    plan = np.stack([12.0 * t, 0.14 * (12.0 * t) ** 2 / 36.0, np.zeros(8)], axis=1)
+    modes = np.stack([plan, plan * [1.0, -1.0, 1.0], plan * [0.5, 0.0, 1.0]])
+    return plan, modes
+
+
+def _figure(**layers):
+    plan, modes = _long_plan()
+    rng = np.random.default_rng(0)
+    lidar = np.zeros((14, 64, 64), np.float32)
+    lidar[:, 30:34, 30:34] = rng.uniform(0.1, 1.0, (14, 4, 4))
+    arguments = dict(lidar_feature=lidar, bev_semantic=rng.integers(0, 7, (32, 64)), predicted=plan,
+                     ground_truth=plan * [0.9, 0.5, 1.0], modes=modes, mode_scores=np.array([2.0, -1.0, 0.0]),
+                     anchors=modes[..., :2] * 1.1)
+    arguments.update(layers)
+    return viz.sample_figure(rng.uniform(0, 1, (3, 64, 256)), **arguments)
+
+
+def test_bev_class_legend_names_every_class_in_its_colour():
+    from navsim_gmf.features.targets import BEV_CLASS_NAMES
+
+    assert viz.BEV_CLASS_LABELS == BEV_CLASS_NAMES  # the drawing code's copy of the class names
+    fig = _figure()
+    legends = [artist for artist in _panel(fig, viz.TEXT_PANEL).get_children() if isinstance(artist, matplotlib.legend.Legend)]
+    (classes,) = [legend for legend in legends if legend.get_title().get_text() == "BEV semantic classes"]
+    assert [text.get_text() for text in classes.get_texts()] == list(BEV_CLASS_NAMES)
+    colours = [matplotlib.colors.to_hex(patch.get_facecolor()) for patch in classes.get_patches()]
+    assert colours == list(viz.BEV_CLASS_COLOURS)
+    (trajectories,) = [legend for legend in legends if legend.get_title().get_text() == "trajectories"]
+    assert {text.get_text() for text in trajectories.get_texts()} == set(viz.TRAJECTORY_LABELS.values())
+    matplotlib.pyplot.close(fig)
+    no_map = _figure(bev_semantic=None)
+    assert all(legend.get_title().get_text() != "BEV semantic classes"
+               for legend in _panel(no_map, viz.TEXT_PANEL).get_children() if isinstance(legend, matplotlib.legend.Legend))
+    matplotlib.pyplot.close(no_map)
+
+
+def test_lidar_and_pillar_panels_have_labelled_colour_bars():
+    from navsim_gmf.features.pillars import KIND_HISTOGRAM, PillarConfig
+
+    fig = _figure()
+    (colorbar,) = _colorbars(fig)
+    assert colorbar.get_ylabel() == "max_z / 8 m"  # 14-D pillars, normalised by z_scale
+    assert "max_z" in _panel(fig, viz.LIDAR_PANEL).get_title()
+    matplotlib.pyplot.close(fig)
+    histogram = PillarConfig(kind=KIND_HISTOGRAM)
+    fig = _figure(lidar_feature=np.full((1, 64, 64), 0.4, np.float32), pillar_config=histogram)
+    assert _colorbars(fig)[0].get_ylabel() == "above_split: points / 5 (clipped at 1)"
+    matplotlib.pyplot.close(fig)
+    raw = viz.pillar_channel_label("max_dz", PillarConfig(), normalised=False)
+    assert raw == "max_dz [m]" and viz.pillar_channel_label("linearity", PillarConfig()) == "linearity (ratio in [0, 1])"
+
+    config = PillarConfig()
+    features = np.zeros((config.num_channels, 16, 16))
+    features[:, 4:8, 4:8] = 1.0
+    fig = viz.pillar_channels_figure(features, config.channel_names, pillar_config=config)
+    labels = [ax.get_ylabel() for ax in _colorbars(fig)]
+    assert len(labels) == config.num_channels and labels[0] == "max_x / 32 m" and labels[4] == "max_ring / 63"
+    matplotlib.pyplot.close(fig)
+
+
+def test_bev_panels_cover_every_drawn_trajectory():
+    plan, modes = _long_plan()
+    fig = _figure()
+    for label in (viz.LIDAR_PANEL, viz.BEV_PANEL):
+        ax = _panel(fig, label)
+        bottom, top = ax.get_ylim()
+        y_at_left, y_at_right = ax.get_xlim()  # +y (left) is drawn on the left
+        drawn = np.concatenate([plan[None, :, :2], modes[..., :2], modes[..., :2] * 1.1])
+        assert bottom <= drawn[..., 0].min() and top >= drawn[..., 0].max() >= 47.0, label
+        assert y_at_right <= drawn[..., 1].min() and y_at_left >= drawn[..., 1].max(), label
+    # The BEV map itself still starts at the ego: the view only grows where something is drawn.
+    assert _panel(fig, viz.BEV_PANEL).get_ylim()[0] == pytest.approx(viz.BEV_TARGET_X_RANGE[0] - viz.VIEW_MARGIN_M)
+    matplotlib.pyplot.close(fig)
+    x_range, y_range = viz.view_ranges((0.0, 32.0), (-32.0, 32.0), None, np.array([[[60.0, -40.0]]]), margin=1.0)
+    assert x_range == (-1.0, 61.0) and y_range == (-41.0, 32.0)
+
+
+def test_empty_panels_draw_no_legend_and_no_warning(rig):
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # "No artists with labels found to put in legend" would raise
+        only_camera = viz.sample_figure(np.zeros((3, 8, 32)))
+        uncalibrated = _figure(cameras=None)
+        projected = _figure(cameras=rig, camera_config=CameraConfig(output_width=256, output_height=64, **CROP_CONFIG))
+    assert _panel(only_camera, viz.CAMERA_PANEL).get_legend() is None
+    assert _panel(only_camera, viz.BEV_PANEL).get_title() == "BEV: nothing to draw"
+    assert not _panel(only_camera, viz.TEXT_PANEL).get_children()[0].get_text() == ""
+    assert _panel(uncalibrated, viz.CAMERA_PANEL).get_legend() is None
+    assert "not projected" in _panel(uncalibrated, viz.CAMERA_PANEL).get_title()
+    assert _panel(projected, viz.CAMERA_PANEL).get_legend() is not None
+    for fig in (only_camera, uncalibrated, projected):
+        matplotlib.pyplot.close(fig)
+
+
+def test_panel_titles_name_only_what_is_drawn():
+    fig = _figure(predicted=None, modes=None, mode_scores=None)
+    assert _panel(fig, viz.BEV_PANEL).get_title() == "BEV: semantic target, anchors, GT"
+    matplotlib.pyplot.close(fig)
+    fig = _figure()
+    assert _panel(fig, viz.BEV_PANEL).get_title() == "BEV: semantic target, anchors, modes, GT, plan"
+    matplotlib.pyplot.close(fig)
+
+
+def _loss_histories():
+    steps = np.arange(1, 41)
+    return {"a": {"loss": list(100.0 / steps), "bev_semantic": list(2.0 / steps), "trajectory_reg_layer0": list(1.0 / steps)},
+            "b": {"loss": list(90.0 / steps[:25]), "bev_semantic": list(1.8 / steps[:25]),
+                  "trajectory_reg_layer0": list(0.9 / steps[:25])}}
+
+
+def test_loss_curves_label_axes_say_what_is_weighted_and_mark_an_early_stop():
+    fig = viz.loss_curves_figure(_loss_histories(), step_budgets={"a": 40, "b": 40},
+                                 weights={"bev_semantic": 10.0, "trajectory_reg_layer0": 8.0})
+    panels = [ax for ax in fig.axes if ax.has_data()]
+    assert [ax.get_title() for ax in panels] == ["loss: the weighted total", "bev_semantic (x 10 in the total)",
+                                                 "trajectory_reg_layer0 (x 8 in the total)"]
+    assert panels[0].get_ylabel() == "weighted total loss"
+    assert all(ax.get_ylabel() == "unweighted loss part" and ax.get_xlabel() == "step" for ax in panels[1:])
+    # Run b stopped at step 25 of 40: a vertical line there in every panel, said in the legend and the total's panel.
+    for ax in panels:
+        assert any(list(line.get_xdata()) == [25, 25] for line in ax.get_lines())
+        assert not any(list(line.get_xdata()) == [40, 40] for line in ax.get_lines())  # a finished: no mark
+    assert any(text.get_text().strip() == "stopped at step 25" for text in panels[0].texts)
+    legend_texts = [text.get_text() for legend in fig.legends for text in legend.get_texts()]
+    assert "b: stopped at step 25 of 40 (time cap)" in legend_texts and "a" in legend_texts
+    matplotlib.pyplot.close(fig)
+
+
+def test_loss_curves_use_one_text_size_and_keep_every_label_inside_the_figure(tmp_path):
+    fig = viz.loss_curves_figure(_loss_histories(), step_budgets={"b": 40})
+    fig.tight_layout(rect=(0.0, viz.LOSS_LEGEND_BAND_INCHES / fig.get_figheight(), 1.0, 1.0))
+    fig.canvas.draw()
+    sizes = set()
+    for ax in fig.axes:
+        if not ax.axison:
+            continue
+        ticks = ax.get_xticklabels(which="both") + ax.get_yticklabels(which="both")
+        sizes.update(label.get_fontsize() for label in ticks if label.get_text())
+        sizes.update({ax.xaxis.label.get_fontsize(), ax.yaxis.label.get_fontsize()})
+    sizes.update(text.get_fontsize() for legend in fig.legends for text in legend.get_texts())
+    assert sizes == {viz.FONT_SIZE}
+    renderer = fig.canvas.get_renderer()
+    figure_box = fig.bbox
+    for ax in fig.axes:
+        low, high = sorted(ax.get_ylim())
+        shown = [label for label in ax.get_yticklabels(which="both") if low <= label.get_position()[1] <= high]
+        for text in [ax.title, ax.xaxis.label, ax.yaxis.label] + shown:
+            if text.get_text() and text.get_visible():
+                box = text.get_window_extent(renderer)
+                assert figure_box.x0 - 1 <= box.x0 and box.x1 <= figure_box.x1 + 1, text.get_text()
+                assert figure_box.y0 - 1 <= box.y0 and box.y1 <= figure_box.y1 + 1, text.get_text()
+    for legend in fig.legends:  # the shared legend sits under the panels, overlapping none
+        box = legend.get_window_extent(renderer)
+        assert all(box.y1 <= ax.get_window_extent(renderer).y0 for ax in fig.axes if ax.axison)
+    matplotlib.pyplot.close(fig)
+    assert _png_size(viz.save_loss_curves(tmp_path / "loss.png", _loss_histories()))[0] > 0

@@ -183,7 +183,12 @@ def decode_features(features: Mapping[str, torch.Tensor]) -> Dict[str, torch.Ten
     return decoded
 
 
+# For readers that unpickle with navsim_gmf.common.safe_pickle: the only two functions our compact
+# tensors call when unpickled (they build arrays from bytes and run nothing else).
+PICKLE_DECODERS = {f"{__name__}.decode_webp": decode_webp, f"{__name__}.decode_sparse_grid": decode_sparse_grid}
+
 __all__ = [
+    "PICKLE_DECODERS",
     "CAMERA_STORAGE",
     "LIDAR_STORAGE",
     "SparseGrid",

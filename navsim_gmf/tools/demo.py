@@ -8,6 +8,9 @@ same number of steps on the same batches (two processes, one core each), then ev
 baseline on the held-out scenes: L2 at 1/2/3/4 s, collision rate against the annotated boxes of the
 future frames, off-road rate against the map's drivable area. Writes ``metrics.md``, ``metrics.json``,
 ``loss_curves.png``, per-sample pictures and the checkpoints into ``<out>/report``.
+
+Module-level imports stay light (numpy, no torch) so that ``navsim-gmf demo --help`` answers at
+once; every function that needs torch imports it.
 """
 
 from __future__ import annotations
@@ -17,17 +20,16 @@ import json
 import math
 import multiprocessing
 import shutil
-import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import TYPE_CHECKING, Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
-import torch
 
 from navsim_gmf.common.atomic import atomic_directory, prepare_output_folder
-from navsim_gmf.tools.tables import markdown_table
+from navsim_gmf.tools.cli import positive_int, subcommand_parser
+from navsim_gmf.tools.tables import Progress, markdown_table
 from navsim_gmf.tools.threads import set_threads
 from navsim_gmf.common.validation import reject_non_finite
 from navsim_gmf.geometry import box_corners_xy
@@ -40,6 +42,9 @@ from navsim_gmf.features.keys import (
     TARGET_KEYS,
     TRAJECTORY_KEY,
 )
+
+if TYPE_CHECKING:
+    import torch
 
 EXIT_OK = 0
 VARIANT_GMF, VARIANT_SA = "gmf", "sa"
@@ -61,12 +66,15 @@ DRIVABLE_QUERY_RADIUS_M = 80.0
 BOX_X, BOX_Y, BOX_LENGTH, BOX_WIDTH, BOX_HEADING = 0, 1, 3, 4, 6
 RESULTS_FILE, METRICS_JSON, METRICS_MD, LOSS_PNG = "train_result.pt", "metrics.json", "metrics.md", "loss_curves.png"
 DATA_FOLDER, CACHE_FOLDER, REPORT_FOLDER, ANCHORS_FILE = "data", "cache", "report", "anchors.npy"
-PROGRESS_INTERVAL_S = 1.0
 # Loss summaries: means over the first and last fifth of a run, at most this many steps each.
 LOSS_WINDOW_STEPS = 20
 FIRST_SUFFIX, LAST_SUFFIX = "_first", "_last"
-# The per-layer regression L1 the losses log (losses.trajectory_loss).
+# The per-layer regression L1 and focal loss the losses log (losses.trajectory_loss).
 REG_LOSS_PREFIX = "trajectory_reg_layer"
+CLS_LOSS_PREFIX = "trajectory_cls_layer"
+# The other loss parts compute_losses logs, each with the LossConfig field of its factor in the total.
+LOSS_PART_WEIGHTS = {"trajectory": "trajectory_weight", "agent_class": "agent_class_weight",
+                     "agent_box": "agent_box_weight", "bev_semantic": "bev_semantic_weight"}
 
 
 @dataclass
@@ -228,7 +236,7 @@ def camera_calibrations(scene: Any) -> Dict[str, Any]:
 def build_samples(data_root: Path, split: str, stride: int, agent_config: Any, with_eval: bool,
                   description: str) -> Dict[str, Any]:
     """Features and targets of every scene of a split, stacked; with ``with_eval`` also the evaluation geometry."""
-    from tqdm import tqdm
+    import torch
 
     from navsim_gmf.features.builders import GMFFeatureBuilder, GMFTargetBuilder
     from navsim_gmf.tools.synth.reader import SynthSceneLoader
@@ -240,7 +248,8 @@ def build_samples(data_root: Path, split: str, stride: int, agent_config: Any, w
     features: Dict[str, List[torch.Tensor]] = {key: [] for key in FEATURE_KEYS}
     targets: Dict[str, List[torch.Tensor]] = {key: [] for key in TARGET_KEYS}
     evaluation: Dict[str, list] = {"boxes": [], "drivable": [], "cameras": []}
-    for token in tqdm(loader.tokens, desc=description, leave=False, file=sys.stdout, mininterval=PROGRESS_INTERVAL_S):
+    progress = Progress(len(loader.tokens), description, unit="samples", leave=False)
+    for token in loader.tokens:
         scene = loader.get_scene_from_token(token)
         for key, value in feature_builder.compute_features(scene.get_agent_input()).items():
             features[key].append(value)
@@ -250,6 +259,8 @@ def build_samples(data_root: Path, split: str, stride: int, agent_config: Any, w
             evaluation["boxes"].append(future_boxes_in_current_frame(scene, num_poses))
             evaluation["drivable"].append(drivable_area_in_current_frame(scene))
             evaluation["cameras"].append(camera_calibrations(scene))
+        progress.update()
+    progress.close()
     if not loader.tokens:
         raise RuntimeError(f"split {split} under {data_root} has no scenes")
     samples = {"tokens": list(loader.tokens),
@@ -266,7 +277,8 @@ def _generate(jobs: List[Tuple[str, int, int, Tuple[int, int], int, bool]], data
     from navsim_gmf.tools.synth import generate_split
 
     for split, num_logs, frames, image_size, seed, write_maps in jobs:
-        generate_split(data, split, num_logs, frames, seed, tuple(image_size), write_maps=write_maps)
+        # A line per log written: generation is the demo's longest step before training.
+        generate_split(data, split, num_logs, frames, seed, tuple(image_size), write_maps=write_maps, progress=True)
 
 
 def generate_data(config: DemoConfig, data: Path) -> List[str]:
@@ -296,12 +308,16 @@ def generate_data(config: DemoConfig, data: Path) -> List[str]:
 
 def concatenate_samples(parts: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
     """One sample dict from several (training splits); evaluation geometry is not concatenated."""
+    import torch
+
     return {"tokens": [token for part in parts for token in part["tokens"]],
             "features": {key: torch.cat([part["features"][key] for part in parts]) for key in parts[0]["features"]},
             "targets": {key: torch.cat([part["targets"][key] for part in parts]) for key in parts[0]["targets"]}}
 
 
-def batch_of(samples: Dict[str, Any], indices: Sequence[int]) -> Tuple[Dict[str, torch.Tensor], Dict[str, torch.Tensor]]:
+def batch_of(samples: Dict[str, Any], indices: Sequence[int]) -> Tuple[Dict[str, "torch.Tensor"], Dict[str, "torch.Tensor"]]:
+    import torch
+
     index = torch.as_tensor(list(indices), dtype=torch.long)
     features = {key: value[index] for key, value in samples["features"].items()}
     targets = {key: value[index] for key, value in samples["targets"].items()}
@@ -316,10 +332,11 @@ def train_variant(job: Dict[str, Any]) -> Dict[str, Any]:
     """Train one variant on the cached training samples; writes and returns its result dict.
 
     ``job``: variant, overrides, cache (path of the training samples), out (result path), seed,
-    batch_size, steps, seconds (safety cap), threads, position (tqdm line). The agent's lr scheduler
-    is stepped once per optimiser step.
+    batch_size, steps, seconds (safety cap), threads, position (the row of its progress bar on a
+    terminal; parallel jobs take different rows). The agent's lr scheduler is stepped once per
+    optimiser step.
     """
-    from tqdm import tqdm
+    import torch
 
     from navsim_gmf.agent import GMFDriveAgent
 
@@ -336,9 +353,8 @@ def train_variant(job: Dict[str, Any]) -> Dict[str, Any]:
     order: List[int] = []
     start = time.perf_counter()
     max_steps = int(job["steps"])
-    progress = tqdm(total=max_steps, desc=f"train {job['variant']}",
-                    position=int(job.get("position", 0)), file=sys.stdout, mininterval=PROGRESS_INTERVAL_S,
-                    dynamic_ncols=True)
+    progress = Progress(max_steps, f"[demo] train {job['variant']}", position=int(job.get("position", 0)),
+                        unit="steps")
     step = 0
     seconds = math.inf if job["seconds"] is None else job["seconds"]
     while step < max_steps and time.perf_counter() - start < seconds:
@@ -358,8 +374,7 @@ def train_variant(job: Dict[str, Any]) -> Dict[str, Any]:
         for name, value in agent.last_loss_components.items():
             history.setdefault(name, []).append(float(value))
         step += 1
-        progress.update(1)
-        progress.set_postfix(loss=f"{history['loss'][-1]:.1f}")
+        progress.update(1, loss=f"{history['loss'][-1]:.1f}")
     progress.close()
     elapsed = time.perf_counter() - start
     print(f"[demo] {job['variant']}: {step} steps in {elapsed:.0f} s ({step / max(elapsed, 1e-9):.2f} steps/s)", flush=True)
@@ -374,6 +389,8 @@ def train_variant(job: Dict[str, Any]) -> Dict[str, Any]:
 
 
 def _train_all(jobs: List[Dict[str, Any]], parallel: bool) -> Dict[str, Dict[str, Any]]:
+    import torch
+
     if parallel and len(jobs) > 1:
         # spawn: a fresh interpreter per variant (no forked torch / numba thread pools).
         context = multiprocessing.get_context("spawn")
@@ -394,7 +411,7 @@ def _train_all(jobs: List[Dict[str, Any]], parallel: bool) -> Dict[str, Dict[str
 # --------------------------------------------------------------------------------------------------
 # Evaluation
 # --------------------------------------------------------------------------------------------------
-def constant_velocity_trajectories(status_feature: torch.Tensor, num_poses: int,
+def constant_velocity_trajectories(status_feature: "torch.Tensor", num_poses: int,
                                    interval_s: float = POSE_INTERVAL_S) -> np.ndarray:
     """(B, P, 3) poses of driving on at the current ego-frame velocity (heading = velocity direction)."""
     velocity = np.asarray(status_feature[:, VELOCITY_COLUMNS], np.float64)
@@ -457,16 +474,18 @@ def trajectory_metrics(predicted: np.ndarray, ground_truth: np.ndarray, evaluati
     return metrics
 
 
-@torch.no_grad()
 def predict(agent: Any, samples: Dict[str, Any], batch_size: int) -> Any:
     """The plans of every sample (a ``visualization.PlanArrays``)."""
+    import torch
+
     from navsim_gmf.visualization import PlanArrays
 
     agent.eval()
     parts = []
-    for start in range(0, len(samples["tokens"]), batch_size):
-        features, _ = batch_of(samples, range(start, min(start + batch_size, len(samples["tokens"]))))
-        parts.append(PlanArrays.from_predictions(agent.forward(features)))
+    with torch.no_grad():
+        for start in range(0, len(samples["tokens"]), batch_size):
+            features, _ = batch_of(samples, range(start, min(start + batch_size, len(samples["tokens"]))))
+            parts.append(PlanArrays.from_predictions(agent.forward(features)))
     return PlanArrays.concatenate(parts)
 
 
@@ -480,6 +499,8 @@ def first_and_last(history: Dict[str, List[float]], name: str) -> Dict[str, floa
 
 
 def held_out_loss(agent: Any, samples: Dict[str, Any], batch_size: int) -> float:
+    import torch
+
     agent.eval()
     total, count = 0.0, 0
     with torch.no_grad():
@@ -489,6 +510,24 @@ def held_out_loss(agent: Any, samples: Dict[str, Any], batch_size: int) -> float
             total += float(agent.compute_loss(features, targets, agent.forward(features))) * len(indices)
             count += len(indices)
     return total / count
+
+
+def loss_weights(loss_config: Any, components: Sequence[str]) -> Dict[str, float]:
+    """Each logged loss part's factor in the total loss (``losses.compute_losses``), for the loss plot.
+
+    The per-layer focal and L1 terms enter through ``trajectory``: their factor is the trajectory
+    weight times their own (``trajectory_cls_weight`` / ``trajectory_reg_weight``).
+    """
+    trajectory = float(loss_config.trajectory_weight)
+    weights: Dict[str, float] = {}
+    for name in components:
+        if name in LOSS_PART_WEIGHTS:
+            weights[name] = float(getattr(loss_config, LOSS_PART_WEIGHTS[name]))
+        elif name.startswith(CLS_LOSS_PREFIX):
+            weights[name] = trajectory * float(loss_config.trajectory_cls_weight)
+        elif name.startswith(REG_LOSS_PREFIX):
+            weights[name] = trajectory * float(loss_config.trajectory_reg_weight)
+    return weights
 
 
 def format_table(rows: Dict[str, Dict[str, float]]) -> str:
@@ -514,6 +553,8 @@ def run_demo(config: DemoConfig) -> Dict[str, Any]:
 
 
 def _run_demo(config: DemoConfig, out: Path, report: Path, final_report: Path) -> Dict[str, Any]:
+    import torch
+
     from navsim_gmf.agent import GMFDriveAgent
     from navsim_gmf.config import resolve_config
     from navsim_gmf.model.planner.anchors import compute_anchors, save_anchors
@@ -534,9 +575,9 @@ def _run_demo(config: DemoConfig, out: Path, report: Path, final_report: Path) -
 
     stage = time.perf_counter()
     base_config = resolve_config(agent_overrides(config, VARIANT_GMF, None))
-    train = concatenate_samples([build_samples(data, split, config.scene_stride, base_config, False, f"features ({split})")
+    train = concatenate_samples([build_samples(data, split, config.scene_stride, base_config, False, f"[demo] features ({split})")
                                  for split in train_splits])
-    heldout = build_samples(data, HELDOUT_SPLIT, config.held_out_stride, base_config, True, "features (held-out)")
+    heldout = build_samples(data, HELDOUT_SPLIT, config.held_out_stride, base_config, True, "[demo] features (held-out)")
     anchors = compute_anchors(train["targets"][TRAJECTORY_KEY].numpy(), num_modes=config.num_modes, seed=config.seed)
     anchors_path = cache / ANCHORS_FILE  # the training input; copied into the report at the end
     save_anchors(anchors_path, anchors)
@@ -561,6 +602,7 @@ def _run_demo(config: DemoConfig, out: Path, report: Path, final_report: Path) -
     timings["train_s"] = time.perf_counter() - stage
 
     stage = time.perf_counter()
+    print(f"[demo] evaluating {', '.join(config.variants)} on {len(heldout['tokens'])} held-out samples", flush=True)
     ground_truth = heldout["targets"][TRAJECTORY_KEY].numpy().astype(np.float64)
     num_poses = ground_truth.shape[1]
     rows: Dict[str, Dict[str, float]] = {}
@@ -593,8 +635,12 @@ def _run_demo(config: DemoConfig, out: Path, report: Path, final_report: Path) -
     timings["evaluate_s"] = time.perf_counter() - stage
 
     stage = time.perf_counter()
-    viz.save_loss_curves(report / LOSS_PNG, {RUN_NAMES[v]: results[v]["history"] for v in config.variants},
-                         title="training loss per step (thin: raw, thick: running mean)")
+    print(f"[demo] drawing the loss curves and {min(config.num_pictures, len(heldout['tokens']))} held-out "
+          f"scenes per model into {final_report}", flush=True)
+    histories = {RUN_NAMES[v]: results[v]["history"] for v in config.variants}
+    viz.save_loss_curves(report / LOSS_PNG, histories, title="training loss per step",
+                         step_budgets={RUN_NAMES[v]: results[v]["steps_budget"] for v in config.variants},
+                         weights=loss_weights(base_config.loss, {name for h in histories.values() for name in h}))
     pictures = _pictures(config, heldout, predictions, base_config, report)
     timings["pictures_s"] = time.perf_counter() - stage
     timings["total_s"] = time.perf_counter() - wall_start
@@ -638,7 +684,9 @@ def _pictures(config: DemoConfig, heldout: Dict[str, Any], predictions: Dict[str
     count = min(config.num_pictures, len(heldout["tokens"]))
     picks = np.linspace(0, len(heldout["tokens"]) - 1, count).round().astype(int) if count else []
     pillars = agent_config.features.pillars
+    normalised = bool(agent_config.features.normalize_lidar)
     written: List[Path] = []
+    progress = Progress(len(picks) * (len(predictions) + 1), "[demo] pictures", unit="files")
     for rank, index in enumerate(picks):
         token = heldout["tokens"][index]
         features = {key: value[index] for key, value in heldout["features"].items()}
@@ -648,33 +696,60 @@ def _pictures(config: DemoConfig, heldout: Dict[str, Any], predictions: Dict[str
                 heldout["targets"][BEV_SEMANTIC_KEY][index].long(), prediction.trajectory[index],
                 heldout["targets"][TRAJECTORY_KEY][index], prediction.modes[index],
                 prediction.mode_scores[index], prediction.anchors[index], heldout["eval"]["cameras"][index],
-                agent_config.features.camera, title=f"{RUN_NAMES[variant]}: held-out scene {token}"))
+                agent_config.features.camera, title=f"{RUN_NAMES[variant]}: held-out scene {token}",
+                pillar_config=pillars, lidar_normalised=normalised))
+            progress.update()
         written.append(viz.save_pillar_channels(features[LIDAR_FEATURE_KEY].numpy(), pillars.channel_names,
                                                 report / f"sample{rank}_pillars.png",
-                                                title=f"normalised pillar channels, scene {token}"))
+                                                title=f"{'normalised ' if normalised else ''}pillar channels, "
+                                                      f"scene {token}",
+                                                pillar_config=pillars, normalised=normalised))
+        progress.update()
+    progress.close()
     return written
 
 
-def demo_main(argv: Optional[Sequence[str]] = None) -> int:
-    """``navsim-gmf demo [--out DIR] [--steps N] [--seed S] [--quick]``."""
+def _default_text(name: str, none_text: str = "none") -> str:
+    # "(default: 1000; --quick: 6)": --quick changes these defaults, so the help names both.
+    value = getattr(DemoConfig(), name)
+    shown = none_text if value is None else f"{value:g}" if isinstance(value, float) else str(value)
+    quick = f"; --quick: {QUICK_OVERRIDES[name]:g}" if name in QUICK_OVERRIDES else ""
+    return f"(default: {shown}{quick})"
+
+
+def demo_parser() -> argparse.ArgumentParser:
+    """``navsim-gmf demo [--out DIR] [--steps N] [--seed S] [--quick] ...``."""
     defaults = DemoConfig()
-    parser = argparse.ArgumentParser(prog="navsim-gmf demo", description=__doc__.splitlines()[0])
-    parser.add_argument("--out", default=defaults.out, help="output folder (data/, cache/, report/)")
-    parser.add_argument("--steps", type=int, default=None, help=f"training steps per model (default {defaults.steps})")
-    parser.add_argument("--max-minutes", type=float, default=None,
-                        help="optional cap on each model's training minutes (default: none, the whole step budget)")
-    parser.add_argument("--seed", type=int, default=defaults.seed)
-    parser.add_argument("--lr", type=float, default=None, help=f"AdamW learning rate (default {defaults.lr:g})")
-    parser.add_argument("--batch-size", type=int, default=None, help=f"training batch (default {defaults.batch_size})")
-    parser.add_argument("--train-logs", type=int, default=None)
-    parser.add_argument("--heldout-logs", type=int, default=None)
-    parser.add_argument("--threads", type=int, default=defaults.threads, help="threads per training process")
-    parser.add_argument("--sequential", action="store_true", help="train the variants one after the other")
-    parser.add_argument("--variants", default=",".join(defaults.variants), help="comma-separated: gmf,sa")
+    parser = subcommand_parser("demo", epilog="docs/demo.md describes the data, the training and the report.")
+    parser.add_argument("--out", metavar="DIR", default=defaults.out, help="output folder (data/, cache/, report/)")
+    parser.add_argument("--steps", metavar="N", type=positive_int, default=None,
+                        help="training steps per model " + _default_text("steps"))
+    parser.add_argument("--max-minutes", metavar="M", type=float, default=None,
+                        help="optional cap on each model's training minutes; a capped run says so in the report "
+                             + _default_text("max_minutes", "none, the whole step budget"))
+    parser.add_argument("--seed", metavar="S", type=int, default=defaults.seed, help="seed of the data, anchors and training")
+    parser.add_argument("--lr", metavar="LR", type=float, default=None, help="peak AdamW learning rate " + _default_text("lr"))
+    parser.add_argument("--batch-size", metavar="B", type=positive_int, default=None,
+                        help="training batch " + _default_text("batch_size"))
+    parser.add_argument("--train-logs", metavar="N", type=positive_int, default=None,
+                        help="synthetic training logs " + _default_text("train_logs"))
+    parser.add_argument("--heldout-logs", metavar="N", type=positive_int, default=None,
+                        help="synthetic held-out logs " + _default_text("heldout_logs"))
+    parser.add_argument("--threads", metavar="T", type=positive_int, default=defaults.threads,
+                        help="torch and numba threads per training process")
+    parser.add_argument("--sequential", action="store_true",
+                        help="train the variants one after the other (default: off, in parallel processes)")
+    parser.add_argument("--variants", metavar="LIST", default=",".join(defaults.variants),
+                        help=f"comma-separated variants to train, of {','.join(RUN_NAMES)}")
     parser.add_argument("--quick", action="store_true", help="tiny run (1-2 minutes) for tests and smoke checks")
     parser.add_argument("--overwrite", action="store_true",
-                        help="empty a non-empty --out folder first (default: refuse to mix two runs)")
-    args = parser.parse_args(argv)
+                        help="empty a non-empty --out folder first (default: off, refuse to mix two runs)")
+    return parser
+
+
+def demo_main(argv: Optional[Sequence[str]] = None) -> int:
+    """``navsim-gmf demo``: see :func:`demo_parser`."""
+    args = demo_parser().parse_args(argv)
     values: Dict[str, Any] = dict(QUICK_OVERRIDES) if args.quick else {}
     values.update(out=args.out, overwrite=args.overwrite, seed=args.seed, threads=args.threads, parallel=not args.sequential,
                   variants=tuple(v.strip() for v in args.variants.split(",") if v.strip()))
@@ -687,4 +762,4 @@ def demo_main(argv: Optional[Sequence[str]] = None) -> int:
 
 __all__ = ["DemoConfig", "QUICK_OVERRIDES", "run_demo", "demo_main", "train_variant", "build_samples",
            "constant_velocity_trajectories", "l2_at_horizons", "collides", "off_road", "ego_polygon",
-           "trajectory_metrics", "format_table", "agent_overrides"]
+           "trajectory_metrics", "format_table", "agent_overrides", "demo_parser", "loss_weights"]

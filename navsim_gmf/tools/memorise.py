@@ -11,7 +11,8 @@ The anchors are 20 arcs (5 speeds x 4 curvatures) none of which is an expert pat
 the regression, not just the choice of the nearest anchor.
 
 ``memorise(config, steps=...)`` trains a fresh agent and returns :class:`MemorisationResult`. The CI
-test (tests/test_memorise.py) and the DiffusionDrive calibration (docs/planner.md) use it.
+test (tests/test_memorise.py) and the DiffusionDrive calibration (docs/planner.md) use it. torch and
+the network are imported inside the functions, so ``navsim-gmf memorise --help`` answers at once.
 """
 
 from __future__ import annotations
@@ -20,10 +21,9 @@ import argparse
 import json
 import math
 from dataclasses import asdict, dataclass
-from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import TYPE_CHECKING, Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
-import torch
 
 from navsim_gmf.features.keys import (
     AGENT_LABELS_KEY,
@@ -35,8 +35,11 @@ from navsim_gmf.features.keys import (
     TRAJECTORY_KEY,
 )
 from navsim_gmf.features.status import DRIVING_COMMAND_SIZE
-from navsim_gmf.model.outputs import MODE_ANCHORS_KEY, PlannerOutput
+from navsim_gmf.tools.cli import positive_int, subcommand_parser
 from navsim_gmf.tools.threads import set_threads
+
+if TYPE_CHECKING:
+    import torch
 
 NUM_SAMPLES = 8
 NUM_POSES = 8
@@ -106,6 +109,8 @@ def memorisation_batch(
 
     :param camera_shape: (3, H, W); :param lidar_shape: (C, H, W); :param target_bev_shape: (H, W).
     """
+    import torch
+
     generator = torch.Generator().manual_seed(seed)
     speeds = np.linspace(MIN_SPEED_MPS, MAX_SPEED_MPS, num_samples)
     commands = np.arange(num_samples) % DRIVING_COMMAND_SIZE
@@ -137,6 +142,8 @@ def plan_errors(
     ``winner_match`` is the fraction of samples whose best mode is the mode of the anchor nearest to
     the expert: the one mode the winner-takes-all loss regresses, so it must be the one that lands.
     """
+    import torch
+
     distance = torch.linalg.norm(plans[..., :2] - expert[..., :2], dim=-1)
     errors = {"l2": float(distance.mean()), "l2_final": float(distance[:, -1].mean())}
     if modes is not None:
@@ -208,7 +215,10 @@ def memorise(
         "shuffled_anchors" (the loss picks its positive mode among permuted anchors, so the mode it
         supervises is not the one that started nearest to the expert).
     """
+    import torch
+
     from navsim_gmf.agent import GMFDriveAgent  # the tool imports the agent, never the reverse
+    from navsim_gmf.model.outputs import MODE_ANCHORS_KEY, PlannerOutput
 
     if lr_schedule not in LR_SCHEDULES:
         raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {lr_schedule!r}")
@@ -268,24 +278,31 @@ def memorise(
     return MemorisationResult(nearest_anchor_l2=nearest, losses=losses, steps=steps, **mean)
 
 
-def memorise_main(argv: Optional[Sequence[str]] = None) -> int:
+def memorise_parser() -> argparse.ArgumentParser:
     """``navsim-gmf memorise [--ci REFERENCE | --preset small_cpu] [--set key=value ...]``."""
+    from navsim_gmf.tools.presets import PRESETS
+
+    parser = subcommand_parser("memorise", epilog=__doc__.split("\n\n")[1].replace("``", "").replace(":class:", ""))
+    parser.add_argument("--preset", default="small_cpu", choices=sorted(PRESETS), help="named override set")
+    parser.add_argument("--ci", choices=sorted(CI_REFERENCES), default=None,
+                        help="the CI guard's setting instead (tests/test_memorise.py): this reference at the CI "
+                             f"sizes, {CI_NUM_SAMPLES} samples, {CI_STEPS} steps, cosine lr (default: none, --preset)")
+    parser.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                        help="a GMFDriveConfig override, e.g. backbone.fusion.variant=sa (repeatable) (default: none)")
+    parser.add_argument("--steps", metavar="N", type=positive_int, default=None,
+                        help=f"training steps (default: {DEFAULT_STEPS}; with --ci {CI_STEPS})")
+    parser.add_argument("--lr", metavar="LR", type=float, default=DEFAULT_LR, help="AdamW learning rate")
+    parser.add_argument("--seed", metavar="S", type=int, default=0, help="initialisation and data seed")
+    return parser
+
+
+def memorise_main(argv: Optional[Sequence[str]] = None) -> int:
+    """``navsim-gmf memorise``: see :func:`memorise_parser`."""
+    args = memorise_parser().parse_args(argv)
     from omegaconf import OmegaConf
 
     from navsim_gmf.tools.presets import preset
 
-    parser = argparse.ArgumentParser(prog="navsim-gmf memorise", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--preset", default="small_cpu", help="named override set (default: small_cpu)")
-    parser.add_argument("--ci", choices=sorted(CI_REFERENCES), default=None,
-                        help="the CI guard's setting instead (tests/test_memorise.py): this reference at the CI "
-                             f"sizes, {CI_NUM_SAMPLES} samples, {CI_STEPS} steps, cosine lr")
-    parser.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
-                        help="a GMFDriveConfig override, e.g. backbone.fusion.variant=sa (repeatable)")
-    parser.add_argument("--steps", type=int, default=None,
-                        help=f"training steps (default {DEFAULT_STEPS}, with --ci {CI_STEPS})")
-    parser.add_argument("--lr", type=float, default=DEFAULT_LR, help=f"AdamW learning rate (default {DEFAULT_LR})")
-    parser.add_argument("--seed", type=int, default=0, help="initialisation and data seed (default 0)")
-    args = parser.parse_args(argv)
     base = ci_overrides(args.ci) if args.ci else preset(args.preset)
     overrides = OmegaConf.to_container(OmegaConf.merge(OmegaConf.create(base), OmegaConf.from_dotlist(args.sets)))
     ci = args.ci is not None

@@ -35,7 +35,6 @@ from navsim_gmf.tools.tables import markdown_table
 from navsim_gmf.common.validation import reject_non_finite
 
 EXIT_OK, EXIT_FAILED = 0, 1
-DESCRIPTION = "Run NAVSIM's own scripts end to end (cache, train, score, submit) on a synthetic split."
 
 # NAVSIM's `mini` train_test_split reads navsim_logs/mini and sensor_blobs/mini: the synthetic split
 # uses that folder name so NAVSIM's own split config applies unchanged.
@@ -427,12 +426,13 @@ def run_smoke(config: SmokeConfig) -> Dict[str, object]:
     return summary
 
 
-def smoke_main(argv: Optional[Sequence[str]] = None) -> int:
-    """``navsim-gmf smoke --out DIR [--navsim-root DIR] [--logs 3 --frames 18 ...]``; 0 when every step passed."""
-    parser = argparse.ArgumentParser(prog="navsim-gmf smoke", description=DESCRIPTION,
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+def smoke_parser() -> argparse.ArgumentParser:
+    """The parser of ``navsim-gmf smoke`` (light: no NAVSIM, no torch)."""
+    from navsim_gmf.tools.cli import subcommand_parser
+
+    parser = subcommand_parser("smoke")
     parser.add_argument("--out", type=Path, required=True, help="working folder (split, NAVSIM_EXP_ROOT, logs)")
-    parser.add_argument("--navsim-root", type=Path, help="NAVSIM checkout holding navsim/ (default: importable one)")
+    parser.add_argument("--navsim-root", type=Path, help="NAVSIM checkout holding navsim/ (default: the importable one)")
     parser.add_argument("--python", default=sys.executable, help="interpreter with NAVSIM installed")
     parser.add_argument("--logs", type=int, default=DEFAULT_LOGS, help="synthetic logs (last one is validation)")
     parser.add_argument("--frames", type=int, default=DEFAULT_FRAMES, help="2 Hz frames per log (>= 14)")
@@ -450,7 +450,14 @@ def smoke_main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--step-timeout", type=int, default=DEFAULT_STEP_TIMEOUT_S, help="seconds per NAVSIM script")
     parser.add_argument("--reuse-split", action="store_true", help="keep an existing <out>/data split")
     parser.add_argument("--agent-override", action="append", default=[],
-                        help="extra Hydra override for gmf_drive, e.g. agent.config.backbone.fusion.variant=sa")
+                        help="extra Hydra override for gmf_drive, repeatable, e.g. "
+                             "agent.config.backbone.fusion.variant=sa (default: none)")
+    return parser
+
+
+def smoke_main(argv: Optional[Sequence[str]] = None) -> int:
+    """``navsim-gmf smoke --out DIR [--navsim-root DIR] [--logs 3 --frames 18 ...]``; 0 when every step passed."""
+    parser = smoke_parser()
     args = parser.parse_args(argv)
     try:
         config = SmokeConfig(

@@ -1,15 +1,21 @@
-"""``navsim-gmf visualize``: pictures of one scene of a NAVSIM-format split, with or without a trained agent."""
+"""``navsim-gmf visualize``: pictures of one scene of a NAVSIM-format split, with or without a trained agent.
+
+Module-level imports stay light (no torch, no matplotlib) so that ``--help`` and ``--list-tokens``
+answer at once; the drawing and the agent are imported when a picture is drawn.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence
-
+from typing import TYPE_CHECKING, Any, Dict, List, Optional, Sequence
 
 from navsim_gmf.features.keys import BEV_SEMANTIC_KEY, CAMERA_FEATURE_KEY, LIDAR_FEATURE_KEY, TRAJECTORY_KEY
-from navsim_gmf.visualization import PinholeCamera, PlanArrays, save_pillar_channels, save_sample_figure, to_numpy
+from navsim_gmf.tools.cli import subcommand_parser
+
+if TYPE_CHECKING:
+    from navsim_gmf.visualization import PlanArrays
 
 # --------------------------------------------------------------------------------------------------
 # One sample of a NAVSIM-format split, with or without a trained agent
@@ -17,11 +23,23 @@ from navsim_gmf.visualization import PinholeCamera, PlanArrays, save_pillar_chan
 PILLARS_SUFFIX = "_pillars"
 CONFIG_SUFFIX = ".config.json"
 EXIT_OK = 0
+# The cameras of the stitched view, in the order the agent's config lists them (features/camera.py).
+STITCHED_CAMERAS = ("cam_l0", "cam_f0", "cam_r0")
+# A listed token and its log, one pair per line (cut -f1 gives the tokens alone).
+TOKEN_LINE_SEPARATOR = "\t"
+TOKENS_EPILOG = (
+    "tokens: a scene is named by the token of its current frame (the last of its 4 history frames),\n"
+    "the 'token' field of a frame in <data>/navsim_logs/<split>/<log>.pkl. Every frame with 4 frames\n"
+    "before and 10 after it (and a road under the ego) is the current frame of one scene.\n"
+    "--list-tokens prints them all, one per line with its log; the demo's pictures name their scene\n"
+    "by this token in their titles (held-out split: <out>/data, --split demo_heldout).")
 
 
-def predictions_for_sample(agent: Any, features: Dict[str, Any]) -> PlanArrays:
+def predictions_for_sample(agent: Any, features: Dict[str, Any]) -> "PlanArrays":
     """Run ``agent.forward`` on one unbatched feature dict: the plan of that sample (no batch axis)."""
     import torch
+
+    from navsim_gmf.visualization import PlanArrays
 
     was_training = agent.training
     agent.eval()
@@ -34,6 +52,13 @@ def predictions_for_sample(agent: Any, features: Dict[str, Any]) -> PlanArrays:
     return PlanArrays(*(array[0] for array in PlanArrays.from_predictions(output)))
 
 
+def scene_title(token: str, with_predictions: bool, with_anchors: bool) -> str:
+    """The figure title: the scene and what is drawn (a picture without a checkpoint shows no plan)."""
+    if with_predictions:
+        return f"scene {token}: plan, modes and anchors of the checkpoint, inputs and GT"
+    return f"scene {token}: inputs, GT" + (" and anchors" if with_anchors else "") + " (no checkpoint)"
+
+
 def visualize_scene(scene: Any, agent: Any, out: Path, with_predictions: bool = True) -> List[Path]:
     """Summary figure (``out``) and pillar channels (``<out stem>_pillars.png``) of one Scene.
 
@@ -42,6 +67,8 @@ def visualize_scene(scene: Any, agent: Any, out: Path, with_predictions: bool = 
         ``with_predictions`` its network draws the modes and the plan (anchors are drawn whenever
         the agent has real ones).
     """
+    from navsim_gmf.visualization import PinholeCamera, save_pillar_channels, save_sample_figure, to_numpy
+
     features: Dict[str, Any] = {}
     for builder in agent.get_feature_builders():
         features.update(builder.compute_features(scene.get_agent_input()))
@@ -55,17 +82,22 @@ def visualize_scene(scene: Any, agent: Any, out: Path, with_predictions: bool = 
         anchors = to_numpy(agent.model.planner.anchors)
     current = scene.frames[int(scene.scene_metadata.num_history_frames) - 1]
     cameras = {name: PinholeCamera.from_navsim(getattr(current.cameras, name)) for name in config.features.cameras}
-    cameras = dict(zip(("cam_l0", "cam_f0", "cam_r0"), cameras.values()))
+    cameras = dict(zip(STITCHED_CAMERAS, cameras.values()))
     out = Path(out)
     token = getattr(scene.scene_metadata, "initial_token", "")
+    pillars = config.features.pillars
+    normalised = bool(config.features.normalize_lidar)
     paths = [save_sample_figure(
         out, features[CAMERA_FEATURE_KEY], features.get(LIDAR_FEATURE_KEY), targets.get(BEV_SEMANTIC_KEY),
         None if predicted is None else predicted.trajectory, targets.get(TRAJECTORY_KEY),
-        None if predicted is None else predicted.modes, None if predicted is None else predicted.mode_scores, anchors, cameras, config.features.camera, title=f"scene {token}")]
+        None if predicted is None else predicted.modes, None if predicted is None else predicted.mode_scores, anchors,
+        cameras, config.features.camera, title=scene_title(token, predicted is not None, anchors is not None),
+        pillar_config=pillars, lidar_normalised=normalised)]
     if LIDAR_FEATURE_KEY in features:
-        paths.append(save_pillar_channels(to_numpy(features[LIDAR_FEATURE_KEY]), config.features.pillars.channel_names,
+        paths.append(save_pillar_channels(to_numpy(features[LIDAR_FEATURE_KEY]), pillars.channel_names,
                                           out.with_name(out.stem + PILLARS_SUFFIX + out.suffix),
-                                          title=f"pillar channels, scene {token}"))
+                                          title=f"{'normalised ' if normalised else ''}pillar channels, scene {token}",
+                                          pillar_config=pillars, normalised=normalised))
     return paths
 
 
@@ -84,28 +116,51 @@ def _agent_overrides(config_path: Optional[Path], checkpoint: Optional[Path]) ->
     return overrides
 
 
-def visualize_main(argv: Optional[Sequence[str]] = None) -> int:
-    """``navsim-gmf visualize --data DIR --split S --token T [--checkpoint CKPT] [--config JSON] [--out FILE]``."""
-    parser = argparse.ArgumentParser(prog="navsim-gmf visualize", description=__doc__.splitlines()[0])
-    parser.add_argument("--data", type=Path, required=True, help="root holding navsim_logs/<split>, sensor_blobs/<split>")
-    parser.add_argument("--split", required=True)
-    parser.add_argument("--token", required=True, help="token of the scene's current frame")
-    parser.add_argument("--checkpoint", type=Path, default=None, help="agent state dict (.pt/.ckpt/.safetensors)")
-    parser.add_argument("--config", type=Path, default=None,
+def visualize_parser() -> argparse.ArgumentParser:
+    """``navsim-gmf visualize --data DIR --split S (--token T | --list-tokens) [--checkpoint CKPT] [--config JSON] [--out FILE]``."""
+    parser = subcommand_parser("visualize", epilog=TOKENS_EPILOG)
+    parser.add_argument("--data", metavar="DIR", type=Path, required=True, help="root holding navsim_logs/<split>, sensor_blobs/<split>")
+    parser.add_argument("--split", metavar="S", required=True, help="split folder name under <data>/navsim_logs (e.g. demo_heldout)")
+    parser.add_argument("--token", metavar="T", default=None,
+                        help="token of the scene's current frame, one of those --list-tokens prints "
+                             "(default: none; required unless --list-tokens)")
+    parser.add_argument("--list-tokens", action="store_true",
+                        help="print the tokens --token accepts for this split, one per line with its log, and exit")
+    parser.add_argument("--checkpoint", metavar="CKPT", type=Path, default=None,
+                        help="agent state dict (.pt/.ckpt/.safetensors) whose plan is drawn "
+                             "(default: none, only the inputs, GT and anchors)")
+    parser.add_argument("--config", metavar="JSON", type=Path, default=None,
                         help="JSON GMFDriveConfig overrides (default: <checkpoint stem>.config.json, else small_cpu)")
-    parser.add_argument("--maps-root", type=Path, default=None, help="NUPLAN_MAPS_ROOT (default: <data>/maps)")
-    parser.add_argument("--out", type=Path, default=None, help="PNG path (default: visualize_<token>.png)")
-    args = parser.parse_args(argv)
+    parser.add_argument("--maps-root", metavar="DIR", type=Path, default=None, help="NUPLAN_MAPS_ROOT (default: <data>/maps)")
+    parser.add_argument("--out", metavar="FILE", type=Path, default=None, help="PNG path (default: visualize_<token>.png)")
+    return parser
 
-    from navsim_gmf.agent import GMFDriveAgent
-    from navsim_gmf.checkpoint import load_checkpoint
+
+def list_tokens(loader: Any) -> List[str]:
+    """The lines ``--list-tokens`` prints: "<token>\\t<log name>" for every scene, log by log."""
+    return [f"{token}{TOKEN_LINE_SEPARATOR}{log}" for log, tokens in loader.get_tokens_list_per_log().items()
+            for token in tokens]
+
+
+def visualize_main(argv: Optional[Sequence[str]] = None) -> int:
+    """``navsim-gmf visualize``: see :func:`visualize_parser`."""
+    parser = visualize_parser()
+    args = parser.parse_args(argv)
+    if args.token is None and not args.list_tokens:
+        parser.error("give --token T (one of the tokens --list-tokens prints) or --list-tokens")
     from navsim_gmf.tools.synth.reader import SynthSceneLoader
 
     # Every frame with a full window can be the current one: index windows at stride 1.
     loader = SynthSceneLoader(args.data, args.split, maps_root=args.maps_root, frame_interval=1)
+    if args.list_tokens:
+        print("\n".join(list_tokens(loader)))
+        return EXIT_OK
     if args.token not in loader.scene_frames:
         parser.error(f"token {args.token} is not the current frame of any scene of {args.split} "
-                     f"({len(loader)} scenes, e.g. {loader.tokens[:3]})")
+                     f"({len(loader)} scenes, e.g. {loader.tokens[:3]}; --list-tokens lists them)")
+    from navsim_gmf.agent import GMFDriveAgent
+    from navsim_gmf.checkpoint import load_checkpoint
+
     agent = GMFDriveAgent(_agent_overrides(args.config, args.checkpoint))
     if args.checkpoint is not None:
         load_checkpoint(agent, args.checkpoint, allow_unsafe_pickle=agent.config.allow_unsafe_pickle)

@@ -3,30 +3,51 @@
 `generate_split(out_root, ...)` writes `navsim_logs/<split>`, `sensor_blobs/<split>` and `maps/`
 (use it as NUPLAN_MAPS_ROOT); `synth_main(argv)` is the `navsim-gmf synth` console entry;
 `navsim_gmf.tools.synth.reader.SynthSceneLoader` reads a split back without NAVSIM.
+
+The world, sensors and map writers (numpy, OpenCV, shapely) are imported when a split is generated,
+and the names this package re-exports from them on first access, so that `navsim-gmf synth --help`
+answers at once.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import List, Optional, Sequence, Tuple
-
-import numpy as np
+from typing import TYPE_CHECKING, Any, List, Optional, Sequence, Tuple
 
 from navsim_gmf.common.atomic import atomic_write_text, prepare_output_folder
-from navsim_gmf.tools.synth.cameras import CameraConfig
-from navsim_gmf.tools.synth.lidar import LidarConfig
-from navsim_gmf.tools.synth.manifest import MANIFEST_NAME, IncompleteSplitError, check_split, split_manifest
-from navsim_gmf.tools.synth.nuplan_map import GpkgConfig, write_nuplan_maps
-from navsim_gmf.tools.synth.roadmap import build_road_map
-from navsim_gmf.tools.synth.world import WorldConfig, simulate_log
-from navsim_gmf.tools.synth.writer import WriterConfig, write_log
+
+if TYPE_CHECKING:
+    from navsim_gmf.tools.synth.lidar import LidarConfig
+    from navsim_gmf.tools.synth.nuplan_map import GpkgConfig
+    from navsim_gmf.tools.synth.world import WorldConfig
+
+# Re-exported names -> the submodule that defines them (imported on first access, PEP 562).
+_LAZY_EXPORTS = {
+    "CameraConfig": "cameras", "LidarConfig": "lidar", "GpkgConfig": "nuplan_map", "WorldConfig": "world",
+    "MANIFEST_NAME": "manifest", "IncompleteSplitError": "manifest", "check_split": "manifest",
+    "split_manifest": "manifest",
+}
 
 MAPS_FOLDER = "maps"
 LOGS_FOLDER, BLOBS_FOLDER = "navsim_logs", "sensor_blobs"
 LOG_NAME_FORMAT = "synth-{split}-{index:04d}"
+# Defaults of generate_split and `navsim-gmf synth`: NAVSIM's 1920 x 1080 cameras, nuPlan's Las Vegas
+# map name, 40 frames = 20 s at 2 Hz (enough for 27 scenes at stride 1).
+DEFAULT_SPLIT = "mini"
+DEFAULT_NUM_LOGS = 2
+DEFAULT_FRAMES_PER_LOG = 40
+DEFAULT_IMAGE_SIZE = (1080, 1920)
+DEFAULT_MAP_LOCATION = "us-nv-las-vegas-strip"
+# NAVSIM cuts 4 history + 10 future frames per scene: a log needs this many for one scene.
+FRAMES_PER_SCENE = 14
+PROGRESS_PREFIX = "[synth]"
+
+
 @dataclass
 class SplitInfo:
     """Where a generated split lives."""
@@ -38,11 +59,12 @@ class SplitInfo:
     log_names: List[str] = field(default_factory=list)
 
 
-def generate_split(out_root, split: str = "mini", num_logs: int = 2, frames_per_log: int = 40, seed: int = 0,
-                   image_size: Tuple[int, int] = (1080, 1920), map_location: str = "us-nv-las-vegas-strip",
+def generate_split(out_root, split: str = DEFAULT_SPLIT, num_logs: int = DEFAULT_NUM_LOGS,
+                   frames_per_log: int = DEFAULT_FRAMES_PER_LOG, seed: int = 0,
+                   image_size: Tuple[int, int] = DEFAULT_IMAGE_SIZE, map_location: str = DEFAULT_MAP_LOCATION,
                    world: Optional[WorldConfig] = None, lidar: Optional[LidarConfig] = None,
                    write_cameras: bool = True, write_lidar: bool = True, write_maps: bool = True,
-                   gpkg: Optional[GpkgConfig] = None, overwrite: bool = False) -> SplitInfo:
+                   gpkg: Optional[GpkgConfig] = None, overwrite: bool = False, progress: bool = False) -> SplitInfo:
     """Simulates `num_logs` logs of `frames_per_log` 2 Hz frames and writes them with the maps.
 
     NAVSIM's SceneLoader cuts logs into scenes of num_history + num_future frames (4 + 10 by default),
@@ -51,11 +73,23 @@ def generate_split(out_root, split: str = "mini", num_logs: int = 2, frames_per_
 
     :param overwrite: replace an existing split of this name (its logs and sensor files); without it
         an existing, non-empty split raises OutputExistsError.
+    :param progress: print a line on stdout for the maps and for every log written (a log of 40
+        frames with cameras takes seconds, a demo's split minutes).
     """
     if num_logs < 1 or frames_per_log < 1:
         raise ValueError(f"num_logs and frames_per_log must be >= 1, got {num_logs}, {frames_per_log}")
     if not split or "/" in split:
         raise ValueError(f"split must be a plain folder name, got {split!r}")
+    import numpy as np
+
+    from navsim_gmf.tools.synth.cameras import CameraConfig
+    from navsim_gmf.tools.synth.lidar import LidarConfig
+    from navsim_gmf.tools.synth.manifest import MANIFEST_NAME, split_manifest
+    from navsim_gmf.tools.synth.nuplan_map import write_nuplan_maps
+    from navsim_gmf.tools.synth.roadmap import build_road_map
+    from navsim_gmf.tools.synth.world import WorldConfig, simulate_log
+    from navsim_gmf.tools.synth.writer import WriterConfig, write_log
+
     world = world or WorldConfig()
     writer = WriterConfig(camera=CameraConfig(image_size=tuple(image_size)), lidar=lidar or LidarConfig(),
                           map_location=map_location, write_cameras=write_cameras, write_lidar=write_lidar)
@@ -65,8 +99,11 @@ def generate_split(out_root, split: str = "mini", num_logs: int = 2, frames_per_
         prepare_output_folder(folder, overwrite, f"navsim-gmf synth (split {split!r})")
     road_map = build_road_map(world.map)
     maps_root = out_root / MAPS_FOLDER
+    start = time.monotonic()
     if write_maps:
         write_nuplan_maps(road_map, maps_root, gpkg)
+        if progress:
+            _progress_line(f"{split}: maps written to {maps_root}", start)
     seeds = np.random.SeedSequence(seed).spawn(num_logs)
     names = []
     for index, log_seed in enumerate(seeds):
@@ -75,35 +112,60 @@ def generate_split(out_root, split: str = "mini", num_logs: int = 2, frames_per_
         name = LOG_NAME_FORMAT.format(split=split, index=index)
         write_log(sim, out_root, split, name, index, writer, np.random.default_rng(write_seed))
         names.append(name)
+        if progress:
+            _progress_line(f"{split}: log {index + 1}/{num_logs} written ({name}, {frames_per_log} frames)", start)
     atomic_write_text(logs_path / MANIFEST_NAME, json.dumps(split_manifest(logs_path, blobs_path, names), indent=1))
     return SplitInfo(out_root, logs_path, blobs_path, maps_root, names)
 
 
-def synth_main(argv: Optional[Sequence[str]] = None) -> int:
+def _progress_line(text: str, start: float) -> None:
+    # One write and a flush per line: the demo generates splits in two processes sharing stdout.
+    sys.stdout.write(f"{PROGRESS_PREFIX} {text}, {time.monotonic() - start:.0f} s\n")
+    sys.stdout.flush()
+
+
+def synth_parser() -> argparse.ArgumentParser:
     """`navsim-gmf synth --out DIR [--split mini] [--logs N] [--frames N] [--seed S] [--height H --width W]`."""
-    parser = argparse.ArgumentParser(prog="navsim-gmf synth", description=__doc__.splitlines()[0])
-    parser.add_argument("--out", required=True, type=Path, help="output root (navsim_logs/, sensor_blobs/, maps/)")
-    parser.add_argument("--split", default="mini")
-    parser.add_argument("--logs", type=int, default=2)
-    parser.add_argument("--frames", type=int, default=40, help="2 Hz frames per log (>= 14 for one scene)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--height", type=int, default=1080)
-    parser.add_argument("--width", type=int, default=1920)
-    parser.add_argument("--location", default="us-nv-las-vegas-strip")
-    parser.add_argument("--no-cameras", action="store_true")
-    parser.add_argument("--no-lidar", action="store_true")
+    from navsim_gmf.tools.cli import positive_int, subcommand_parser
+
+    parser = subcommand_parser("synth")
+    parser.add_argument("--out", metavar="DIR", required=True, type=Path, help="output root (navsim_logs/, sensor_blobs/, maps/)")
+    parser.add_argument("--split", metavar="S", default=DEFAULT_SPLIT, help="split (folder) name")
+    parser.add_argument("--logs", metavar="N", type=positive_int, default=DEFAULT_NUM_LOGS, help="number of logs")
+    parser.add_argument("--frames", metavar="N", type=positive_int, default=DEFAULT_FRAMES_PER_LOG,
+                        help=f"2 Hz frames per log (>= {FRAMES_PER_SCENE} for one scene)")
+    parser.add_argument("--seed", metavar="S", type=int, default=0, help="seed of routes, traffic and sensor noise")
+    parser.add_argument("--height", metavar="H", type=positive_int, default=DEFAULT_IMAGE_SIZE[0], help="camera image height (px)")
+    parser.add_argument("--width", metavar="W", type=positive_int, default=DEFAULT_IMAGE_SIZE[1], help="camera image width (px)")
+    parser.add_argument("--location", metavar="NAME", default=DEFAULT_MAP_LOCATION, help="map location name the logs refer to")
+    parser.add_argument("--no-cameras", action="store_true", help="write no camera images")
+    parser.add_argument("--no-lidar", action="store_true", help="write no LiDAR point clouds")
     parser.add_argument("--no-maps", action="store_true", help="skip the GPKG maps (e.g. already written)")
     parser.add_argument("--overwrite", action="store_true",
-                        help="replace an existing split of this name (default: refuse to mix two runs)")
-    args = parser.parse_args(argv)
+                        help="replace an existing split of this name (default: off, refuse to mix two runs)")
+    parser.add_argument("--quiet", action="store_true", help="no progress line per log written")
+    return parser
+
+
+def synth_main(argv: Optional[Sequence[str]] = None) -> int:
+    """`navsim-gmf synth`: see :func:`synth_parser`."""
+    args = synth_parser().parse_args(argv)
     info = generate_split(args.out, args.split, args.logs, args.frames, args.seed, (args.height, args.width),
                           args.location, write_cameras=not args.no_cameras, write_lidar=not args.no_lidar,
-                          write_maps=not args.no_maps, overwrite=args.overwrite)
+                          write_maps=not args.no_maps, overwrite=args.overwrite, progress=not args.quiet)
     print(f"wrote {len(info.log_names)} logs to {info.logs_path}")
     print(f"export NUPLAN_MAPS_ROOT={info.maps_root} NUPLAN_MAP_VERSION=nuplan-maps-v1.0")
     print(f"export OPENSCENE_DATA_ROOT={info.out_root}")
     return 0
 
 
-__all__ = ["SplitInfo", "generate_split", "check_split", "IncompleteSplitError", "synth_main", "WorldConfig", "LidarConfig", "CameraConfig",
-           "GpkgConfig"]
+def __getattr__(name: str) -> Any:
+    if name in _LAZY_EXPORTS:
+        import importlib
+
+        return getattr(importlib.import_module(f"{__name__}.{_LAZY_EXPORTS[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+__all__ = ["SplitInfo", "generate_split", "check_split", "IncompleteSplitError", "synth_main", "synth_parser",
+           "WorldConfig", "LidarConfig", "CameraConfig", "GpkgConfig"]
