@@ -235,6 +235,7 @@ def _ours_beside(model: nn.Module, overrides: dict, features: dict):
 
 def run_demo(args, setting) -> None:
     from navsim_gmf.tools.demo import DemoConfig, agent_overrides, batch_of, constant_velocity_trajectories, l2_at_horizons
+    from navsim_gmf.features.storage import decode_features
     from navsim_gmf.losses import nearest_anchor
     from navsim_gmf.optim import OptimizerConfig, _cosine_factor
 
@@ -242,6 +243,8 @@ def run_demo(args, setting) -> None:
         raise SystemExit("--setting demo needs --demo-out (the folder a `navsim-gmf demo` run wrote)")
     demo = DemoConfig(seed=args.seed)
     samples = torch.load(Path(args.demo_out) / "cache" / "train_samples.pt", weights_only=False)
+    # The demo caches features in the agent's storage dtypes; DiffusionDrive's network takes float32.
+    samples["features"] = decode_features(samples["features"])
     anchors_path = Path(args.demo_out) / "report" / "anchors.npy"
     lidar_channels = samples["features"]["lidar_feature"].shape[1]
     config, model = build_diffusiondrive(setting, anchors_path, args.seed, lidar_channels)
