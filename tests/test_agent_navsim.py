@@ -189,11 +189,19 @@ def test_navsim_scene_loader_input_gives_a_navsim_trajectory(split, hydra_agent)
     np.testing.assert_array_equal(hydra_agent.compute_trajectory(agent_input).poses, first.poses)
 
 
-def test_full_resolution_hand_built_agent_input(hydra_agent):
+def test_full_resolution_hand_built_agent_input(hydra_agent, monkeypatch, caplog):
+    from navsim_gmf.agent import PlanningError
+
     agent_input = full_resolution_agent_input()
     assert_navsim_trajectory(hydra_agent.compute_trajectory(agent_input))
     agent_input.cameras[-1].cam_f0 = navsim_dataclasses.Camera()  # image None: not loaded
-    with pytest.raises(ValueError, match="cam_f0"):
+    # The default policy (fallback) plans constant velocity and logs the missing camera by name ...
+    with caplog.at_level("ERROR", logger="navsim_gmf.agent"):
+        assert_navsim_trajectory(hydra_agent.compute_trajectory(agent_input))
+    assert "cam_f0" in caplog.text
+    # ... and "raise" raises, naming it.
+    monkeypatch.setattr(hydra_agent.config, "plan_failure_policy", "raise")
+    with pytest.raises(PlanningError, match="cam_f0"):
         hydra_agent.compute_trajectory(agent_input)
 
 

@@ -37,7 +37,7 @@ from navsim_gmf.tools.submission import (
     TRAJECTORY_CLASS_PATH,
     validate_submission,
 )
-from navsim_gmf.tools.synth import IncompleteSplitError, generate_split
+from navsim_gmf.tools.synth import IncompleteSplitError, generate_split, manifest_path
 from navsim_gmf.tools.synth.reader import SynthSceneLoader
 
 CAMERAS = ("cam_f0", "cam_l0", "cam_l1", "cam_l2", "cam_r0", "cam_r1", "cam_r2", "cam_b0")
@@ -242,8 +242,8 @@ def test_synth_refuses_to_mix_runs_and_the_reader_refuses_incomplete_splits(tmp_
     with pytest.raises(IncompleteSplitError, match="mixed in"):
         SynthSceneLoader(tmp_path, "mini", maps_root=tmp_path / "maps")
     (info.logs_path / "synth-mini-0009.pkl").unlink()
-    (info.logs_path / "manifest.json").unlink()  # as after a Ctrl-C before the last write
-    with pytest.raises(IncompleteSplitError, match="no manifest.json"):
+    manifest_path(info.logs_path).unlink()  # as after a Ctrl-C before the last write
+    with pytest.raises(IncompleteSplitError, match="has no manifest"):
         SynthSceneLoader(tmp_path, "mini", maps_root=tmp_path / "maps")
 
 

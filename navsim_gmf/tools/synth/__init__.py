@@ -29,7 +29,7 @@ if TYPE_CHECKING:
 # Re-exported names -> the submodule that defines them (imported on first access, PEP 562).
 _LAZY_EXPORTS = {
     "CameraConfig": "cameras", "LidarConfig": "lidar", "GpkgConfig": "nuplan_map", "WorldConfig": "world",
-    "MANIFEST_NAME": "manifest", "IncompleteSplitError": "manifest", "check_split": "manifest",
+    "MANIFEST_SUFFIX": "manifest", "manifest_path": "manifest", "IncompleteSplitError": "manifest", "check_split": "manifest",
     "split_manifest": "manifest",
 }
 
@@ -84,7 +84,7 @@ def generate_split(out_root, split: str = DEFAULT_SPLIT, num_logs: int = DEFAULT
 
     from navsim_gmf.tools.synth.cameras import CameraConfig
     from navsim_gmf.tools.synth.lidar import LidarConfig
-    from navsim_gmf.tools.synth.manifest import MANIFEST_NAME, split_manifest
+    from navsim_gmf.tools.synth.manifest import manifest_path, split_manifest
     from navsim_gmf.tools.synth.nuplan_map import write_nuplan_maps
     from navsim_gmf.tools.synth.roadmap import build_road_map
     from navsim_gmf.tools.synth.world import WorldConfig, simulate_log
@@ -97,6 +97,8 @@ def generate_split(out_root, split: str = DEFAULT_SPLIT, num_logs: int = DEFAULT
     logs_path, blobs_path = out_root / LOGS_FOLDER / split, out_root / BLOBS_FOLDER / split
     for folder in (logs_path, blobs_path):
         prepare_output_folder(folder, overwrite, f"navsim-gmf synth (split {split!r})")
+    # The old split's manifest goes first, so that a run cut short is never read as complete.
+    manifest_path(logs_path).unlink(missing_ok=True)
     road_map = build_road_map(world.map)
     maps_root = out_root / MAPS_FOLDER
     start = time.monotonic()
@@ -114,7 +116,7 @@ def generate_split(out_root, split: str = DEFAULT_SPLIT, num_logs: int = DEFAULT
         names.append(name)
         if progress:
             _progress_line(f"{split}: log {index + 1}/{num_logs} written ({name}, {frames_per_log} frames)", start)
-    atomic_write_text(logs_path / MANIFEST_NAME, json.dumps(split_manifest(logs_path, blobs_path, names), indent=1))
+    atomic_write_text(manifest_path(logs_path), json.dumps(split_manifest(logs_path, blobs_path, names), indent=1))
     return SplitInfo(out_root, logs_path, blobs_path, maps_root, names)
 
 

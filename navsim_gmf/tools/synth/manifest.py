@@ -14,8 +14,10 @@ from typing import List, Optional, Sequence
 
 from navsim_gmf.common.errors import UserInputError
 
-# Written last into navsim_logs/<split>: the reader refuses a split without it, or whose files differ.
-MANIFEST_NAME = "manifest.json"
+# Written last as navsim_logs/<split>.manifest.json, beside the split's folder and not in it: NAVSIM's
+# SceneLoader unpickles every file in navsim_logs/<split> (v1.1 and v2), so a manifest there breaks
+# it. The reader refuses a split without its manifest, or whose files differ.
+MANIFEST_SUFFIX = ".manifest.json"
 MANIFEST_FORMAT = 1
 HASH_CHUNK_BYTES = 1 << 20
 
@@ -45,15 +47,21 @@ def split_manifest(logs_path: Path, blobs_path: Path, log_names: Sequence[str]) 
         for name in log_names}}
 
 
+def manifest_path(logs_path: Path) -> Path:
+    """Where the manifest of the split in ``navsim_logs/<split>`` lives: ``navsim_logs/<split>.manifest.json``."""
+    logs_path = Path(logs_path)
+    return logs_path.parent / f"{logs_path.name}{MANIFEST_SUFFIX}"
+
+
 def check_split(logs_path: Path, blobs_path: Optional[Path] = None) -> List[str]:
     """The log names of a complete split; raise IncompleteSplitError naming what differs."""
-    manifest_path = Path(logs_path) / MANIFEST_NAME
-    if not manifest_path.is_file():
+    path = manifest_path(logs_path)
+    if not path.is_file():
         raise IncompleteSplitError(
-            f"{logs_path} has no {MANIFEST_NAME}: the split is incomplete (an interrupted `navsim-gmf synth`?) or "
-            f"was not written by navsim-gmf; regenerate it with --overwrite"
+            f"{logs_path} has no manifest {path.name}: the split is incomplete (an interrupted `navsim-gmf synth`?) "
+            f"or was not written by navsim-gmf; regenerate it with --overwrite"
         )
-    manifest = json.loads(manifest_path.read_text())
+    manifest = json.loads(path.read_text())
     logs = manifest.get("logs", {})
     found = sorted(path.stem for path in Path(logs_path).glob("*.pkl"))
     if found != sorted(logs):
