@@ -29,6 +29,7 @@ from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
 from navsim_gmf.features.camera import UINT8_MAX  # noqa: E402
+from navsim_gmf.features.keys import BEV_CLASS_NAMES  # noqa: E402
 from navsim_gmf.model.outputs import PlannerOutput  # noqa: E402
 
 # Figure geometry.
@@ -404,10 +405,6 @@ def densify_trajectory(trajectory: np.ndarray, samples_per_segment: int = 8) -> 
 # --------------------------------------------------------------------------------------------------
 # Colours of the BEV semantic classes, in features/targets.py's BEV_CLASS_NAMES order.
 BEV_CLASS_COLOURS = ("#ffffff", "#9e9e9e", "#d9c9a3", "#ffd54f", "#8d6e63", "#1565c0", "#e53935")
-# The legend's names of those classes: targets.BEV_CLASS_NAMES, repeated because that module reaches
-# navsim_api and the drawing code must not (tests/test_import_rooms.py); tests/test_visualization.py
-# checks that the two agree.
-BEV_CLASS_LABELS = ("background", "road", "walkways", "centerline", "static_objects", "vehicles", "pedestrians")
 # Edge of the legend's class patches: the white background class must show on a white figure.
 LEGEND_PATCH_EDGE = "#606060"
 # The BEV semantic target covers the front half of the LiDAR square (targets.py).
@@ -607,9 +604,9 @@ def sample_figure(
 
 
 def bev_class_legend_handles() -> List[Patch]:
-    """One patch per BEV semantic class, in its colour, named as targets.BEV_CLASS_NAMES."""
+    """One patch per BEV semantic class, in its colour, named as BEV_CLASS_NAMES."""
     return [Patch(facecolor=colour, edgecolor=LEGEND_PATCH_EDGE, label=name)
-            for name, colour in zip(BEV_CLASS_LABELS, BEV_CLASS_COLOURS)]
+            for name, colour in zip(BEV_CLASS_NAMES, BEV_CLASS_COLOURS)]
 
 
 def save_sample_figure(path: Path, camera_feature: Any, *layers: Any, **named_layers: Any) -> Path:

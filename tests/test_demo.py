@@ -142,7 +142,7 @@ ESCAPES = ("\r", "\x1b")
 def test_progress_prints_plain_lines_when_not_a_terminal():
     import io
 
-    from navsim_gmf.tools.tables import Progress
+    from navsim_gmf.tools.progress import Progress
 
     stream = io.StringIO()  # not a terminal, as a redirected log
     # No time-based lines (infinite interval): exactly one line per 10 % of the total.
@@ -159,7 +159,7 @@ def test_progress_prints_plain_lines_when_not_a_terminal():
 def test_progress_says_where_an_early_stop_left_off_and_can_print_every_update():
     import io
 
-    from navsim_gmf.tools.tables import Progress
+    from navsim_gmf.tools.progress import Progress
 
     stream = io.StringIO()
     progress = Progress(100, "run", stream=stream, line_interval_s=math.inf)
@@ -178,7 +178,7 @@ def test_progress_says_where_an_early_stop_left_off_and_can_print_every_update()
 def test_progress_draws_a_bar_on_a_terminal():
     import io
 
-    from navsim_gmf.tools.tables import Progress
+    from navsim_gmf.tools.progress import Progress
 
     stream = io.StringIO()
     with Progress(4, "bar", stream=stream, position=1, terminal=True) as progress:

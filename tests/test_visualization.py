@@ -249,7 +249,6 @@ def _figure(**layers):
 def test_bev_class_legend_names_every_class_in_its_colour():
     from navsim_gmf.features.targets import BEV_CLASS_NAMES
 
-    assert viz.BEV_CLASS_LABELS == BEV_CLASS_NAMES  # the drawing code's copy of the class names
     fig = _figure()
     legends = [artist for artist in _panel(fig, viz.TEXT_PANEL).get_children() if isinstance(artist, matplotlib.legend.Legend)]
     (classes,) = [legend for legend in legends if legend.get_title().get_text() == "BEV semantic classes"]

@@ -4,8 +4,9 @@
 last of the history by default):
 
 - ``camera_feature`` (3, 256, 1024): TransFuser's stitched cam_l0 | cam_f0 | cam_r0, stored as the
-  uint8 image (default) or as float32 in [0, 1] (TransFuser's layout); ``features.storage``.
-- ``lidar_feature`` (C, 256, 256) float32 (or float16, ``features.storage``): pillar features of the merged LiDAR cloud
+  uint8 image (default, pickled as lossless WebP) or as float32 in [0, 1] (TransFuser's layout);
+  ``features.storage``.
+- ``lidar_feature`` (C, 256, 256) float16 by default (float32 with ``features.storage``): pillar features of the merged LiDAR cloud
   (``features/pillars.py``; C = 14 for GMF-Drive, 8 for the pooled-only ablation, 1 for TransFuser's
   histogram), per-channel normalised unless ``FeatureConfig.normalize_lidar`` is off.
 - ``status_feature`` (8,) float32: driving command (4), velocity (2), acceleration (2).
@@ -76,8 +77,8 @@ class FeatureConfig:
     camera: CameraConfig = field(default_factory=CameraConfig)
     # LiDAR BEV features (default: GMF-Drive's 14-D pillars on NAVSIM's 256 x 256, 0.25 m grid).
     pillars: PillarConfig = field(default_factory=PillarConfig)
-    # The dtypes written to NAVSIM's cache (camera uint8 = lossless, a quarter of float32's bytes);
-    # the network decodes them to float32 (features.storage).
+    # How the features are stored in NAVSIM's cache (default: the camera's uint8 image as lossless
+    # WebP, LiDAR float16 as its occupied cells); the network decodes them to float32.
     storage: StorageConfig = field(default_factory=StorageConfig)
     # Divide each pillar channel by its physical scale (pillars.normalize_pillar_features) so
     # channels land near [-1, 1]; off feeds raw metres / intensities.

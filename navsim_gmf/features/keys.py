@@ -18,3 +18,8 @@ AGENT_STATES_KEY = "agent_states"
 AGENT_LABELS_KEY = "agent_labels"
 BEV_SEMANTIC_KEY = "bev_semantic_map"
 TARGET_KEYS = (TRAJECTORY_KEY, AGENT_STATES_KEY, AGENT_LABELS_KEY, BEV_SEMANTIC_KEY)
+
+# The classes of the BEV semantic target, in index order (targets.py rasterises them; the drawing
+# code names them in its legend). Here, in a module that imports nothing, so that the drawing code
+# names them without reaching targets.py's map layer (navsim_api).
+BEV_CLASS_NAMES = ("background", "road", "walkways", "centerline", "static_objects", "vehicles", "pedestrians")

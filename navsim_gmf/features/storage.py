@@ -17,7 +17,7 @@ which dominates every cache. Two mechanisms make ours smaller without touching N
   see ordinary tensors, and decoding runs in parallel in the workers.
 
 A cache written by another configuration decodes too: what is stored says how it was written.
-Results behind the defaults: docs/cache.md (``benchmarks/bench_cache.py``).
+Results behind the defaults: docs/performance.md (``benchmarks/bench_cache.py``).
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ from typing import Any, Dict, Mapping, Tuple
 import numpy as np
 import torch
 
+from navsim_gmf.common.validation import config_error, require_one_of
 from navsim_gmf.features.camera import UINT8_MAX
 from navsim_gmf.features.keys import CAMERA_FEATURE_KEY, LIDAR_FEATURE_KEY
 
@@ -39,7 +40,7 @@ LIDAR_STORAGE = (LIDAR_FLOAT32, LIDAR_FLOAT16)
 # float16's largest finite value: a LiDAR feature beyond it cannot be stored as float16.
 FLOAT16_MAX = float(np.finfo(np.float16).max)
 # Lossless WebP effort: method 0 with quality 25 encodes a 1024 x 256 image in ~15 ms at ~2 % more
-# bytes than the slowest setting (~90-140 ms); docs/cache.md has the measurements.
+# bytes than the slowest setting (~90-140 ms); docs/performance.md has the measurements.
 WEBP_METHOD = 0
 WEBP_EFFORT = 25
 CHANNELS_LAST = (1, 2, 0)
@@ -60,12 +61,10 @@ class StorageConfig:
     sparse_lidar: bool = True
 
     def __post_init__(self) -> None:
-        if self.camera not in CAMERA_STORAGE:
-            raise ValueError(f"StorageConfig.camera must be one of {CAMERA_STORAGE}, got {self.camera!r}")
-        if self.lidar not in LIDAR_STORAGE:
-            raise ValueError(f"StorageConfig.lidar must be one of {LIDAR_STORAGE}, got {self.lidar!r}")
+        require_one_of(self, "camera", CAMERA_STORAGE)
+        require_one_of(self, "lidar", LIDAR_STORAGE)
         if not isinstance(self.sparse_lidar, bool):
-            raise ValueError(f"StorageConfig.sparse_lidar must be a bool, got {self.sparse_lidar!r}")
+            raise config_error(self, "sparse_lidar", "a bool")
 
 
 def transfuser_layout() -> StorageConfig:

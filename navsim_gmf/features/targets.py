@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 from shapely import affinity
 
+from navsim_gmf.features.keys import BEV_CLASS_NAMES
 from navsim_gmf.navsim_api import SemanticMapLayer, make_point
 from navsim_gmf.geometry import NAVSIM_GEOMETRY, NAVSIM_RESOLUTION_M, POSE_DIMS, BEVGeometry, fill_unset
 from navsim_gmf.common.validation import reject_non_finite, require_at_least, require_less, require_positive
@@ -72,15 +73,6 @@ BEV_CENTERLINE = 3
 BEV_STATIC_OBJECTS = 4
 BEV_VEHICLES = 5
 BEV_PEDESTRIANS = 6
-BEV_CLASS_NAMES = (
-    "background",
-    "road",
-    "walkways",
-    "centerline",
-    "static_objects",
-    "vehicles",
-    "pedestrians",
-)
 NUM_BEV_CLASSES = len(BEV_CLASS_NAMES)
 
 

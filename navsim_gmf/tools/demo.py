@@ -29,7 +29,8 @@ import numpy as np
 
 from navsim_gmf.common.atomic import atomic_directory, prepare_output_folder
 from navsim_gmf.tools.cli import positive_int, subcommand_parser
-from navsim_gmf.tools.tables import Progress, markdown_table
+from navsim_gmf.tools.progress import Progress
+from navsim_gmf.tools.tables import markdown_table
 from navsim_gmf.tools.threads import set_threads
 from navsim_gmf.common.validation import reject_non_finite
 from navsim_gmf.geometry import box_corners_xy

@@ -32,7 +32,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 from navsim_gmf.tools.presets import preset
 from navsim_gmf.tools.tables import markdown_table
-from navsim_gmf.common.validation import reject_non_finite
+from navsim_gmf.common.validation import reject_non_finite, require_one_of
 
 EXIT_OK, EXIT_FAILED = 0, 1
 
@@ -122,8 +122,7 @@ class SmokeConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"SmokeConfig.{name} must be >= 1, got {getattr(self, name)}")
         preset(self.preset)  # KeyError naming the known presets
-        if self.worker not in WORKERS:
-            raise ValueError(f"SmokeConfig.worker must be one of {WORKERS}, got {self.worker!r}")
+        require_one_of(self, "worker", WORKERS)
         if self.worker_threads is not None and (self.worker == WORKER_SEQUENTIAL or self.worker_threads < 1):
             raise ValueError(f"SmokeConfig.worker_threads must be >= 1 and needs a parallel worker, got "
                              f"{self.worker_threads} with worker {self.worker!r}")
