@@ -207,3 +207,28 @@ def test_bad_inputs_raise():
         model(image, torch.cat((lidar, lidar)))
     with pytest.raises(ValueError, match="image"):
         model(image[:, :1], lidar)
+
+
+@pytest.mark.parametrize("variant", ["gmf", "sa"])
+def test_channels_last_computes_the_same_function(variant):
+    # The layout is a speed choice only: same weights, same outputs and gradients (float64).
+    torch.manual_seed(0)
+    fast = GMFBackbone(fast_config(variant, channels_last=True)).double()
+    plain = GMFBackbone(fast_config(variant, channels_last=False)).double()
+    plain.load_state_dict(fast.state_dict())
+    conv_weights = [m.weight for m in fast.modules() if isinstance(m, torch.nn.Conv2d) and m.kernel_size != (1, 1)]
+    assert conv_weights and all(w.is_contiguous(memory_format=torch.channels_last) for w in conv_weights)
+    image, lidar = (t.double() for t in make_inputs(2))
+    for training in (True, False):
+        fast.train(training)
+        plain.train(training)
+        outputs = []
+        for model in (fast, plain):
+            torch.manual_seed(1)  # the same dropout draws
+            outputs.append(model(image, lidar))
+        for got, want in zip(*outputs):
+            torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)
+    sum(o.square().sum() for o in outputs[0]).backward()
+    sum(o.square().sum() for o in outputs[1]).backward()
+    for (name, got), want in zip(fast.named_parameters(), plain.parameters()):
+        torch.testing.assert_close(got.grad, want.grad, rtol=1e-9, atol=1e-10, msg=name)

@@ -195,7 +195,7 @@ def test_channels_last_depthwise_conv_equals_plain_conv():
     x = torch.randn(2, 6, 9, 7, dtype=torch.float64, requires_grad=True)
     x_plain = x.detach().clone().requires_grad_(True)
     out, ref = fast(x), plain(x_plain)
-    assert out.is_contiguous() and out.shape == ref.shape
+    assert out.is_contiguous(memory_format=torch.channels_last) and out.shape == ref.shape
     torch.testing.assert_close(out, ref, rtol=1e-12, atol=1e-12)
     out.square().sum().backward()
     ref.square().sum().backward()

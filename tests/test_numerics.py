@@ -133,3 +133,29 @@ def test_sine_position_2d_values():
     expected = torch.tensor([math.sin(angle_row), math.cos(angle_row), math.sin(angle_col), math.cos(angle_col)],
                             dtype=torch.float64)
     torch.testing.assert_close(code[row * 3 + col], expected, rtol=0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("channels_last", [True, False])
+@pytest.mark.parametrize("bias", [True, False])
+def test_pointwise_conv_is_the_1x1_convolution(channels_last, bias):
+    from navsim_gmf.ops.numerics import PointwiseConv2d
+
+    torch.manual_seed(0)
+    fast = PointwiseConv2d(6, 5, bias=bias).double()
+    plain = torch.nn.Conv2d(6, 5, kernel_size=1, bias=bias).double()
+    plain.load_state_dict(fast.state_dict())
+    assert set(fast.state_dict()) == set(plain.state_dict())
+    x = torch.randn(2, 6, 7, 3, dtype=torch.float64)
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    x_fast, x_plain = x.clone().requires_grad_(True), x.clone().requires_grad_(True)
+    out, ref = fast(x_fast), plain(x_plain)
+    assert out.shape == ref.shape == (2, 5, 7, 3)
+    assert out.is_contiguous(memory_format=torch.channels_last) == channels_last
+    torch.testing.assert_close(out, ref, rtol=1e-12, atol=1e-12)
+    grad = torch.randn_like(ref)
+    out.backward(grad)
+    ref.backward(grad)
+    torch.testing.assert_close(x_fast.grad, x_plain.grad, rtol=1e-12, atol=1e-12)
+    for got, want in zip(fast.parameters(), plain.parameters()):
+        torch.testing.assert_close(got.grad, want.grad, rtol=1e-12, atol=1e-12)

@@ -144,3 +144,57 @@ def test_module_finite_under_bf16_autocast():
     with torch.autocast("cpu", dtype=torch.bfloat16):
         out = module(x)
     assert out.shape == x.shape and torch.isfinite(out).all()
+
+
+def _uncached(module: BEVPolarPositionalEncoding, x: torch.Tensor) -> torch.Tensor:
+    projected = module.pe_projection(polar_positional_encoding(x.shape[2], x.shape[3], x.shape[1]).to(x.dtype)[None])
+    gate = torch.sigmoid(module.gate_from_features(x) + module.gate_from_encoding(projected))
+    return x + gate * projected
+
+
+def test_inference_cache_reused_and_invalidated_by_every_weight_change():
+    torch.manual_seed(0)
+    module = BEVPolarPositionalEncoding(PolarPEConfig(), 8).double()
+    x = torch.randn(1, 8, 6, 5, dtype=torch.float64)
+    with torch.no_grad():
+        first = module.projected_encoding(x)
+        assert all(a is b for a, b in zip(module.projected_encoding(x), first))  # reused
+        torch.testing.assert_close(module(x), _uncached(module, x), rtol=1e-12, atol=1e-12)
+    # An optimizer step writes in place.
+    optimizer = torch.optim.SGD(module.parameters(), lr=0.5)
+    module(x).square().sum().backward()
+    optimizer.step()
+    with torch.no_grad():
+        assert not torch.equal(module.projected_encoding(x)[0], first[0])
+        torch.testing.assert_close(module(x), _uncached(module, x), rtol=1e-12, atol=1e-12)
+        # load_state_dict copies in place; replacing a parameter changes its storage.
+        other = BEVPolarPositionalEncoding(PolarPEConfig(), 8).double()
+        module.load_state_dict(other.state_dict())
+        torch.testing.assert_close(module(x), _uncached(other, x), rtol=1e-12, atol=1e-12)
+        module.gate_from_encoding.weight = torch.nn.Parameter(torch.zeros_like(module.gate_from_encoding.weight))
+        torch.testing.assert_close(module(x), _uncached(module, x), rtol=1e-12, atol=1e-12)
+
+
+def test_no_cache_with_autograd_and_the_projection_gets_gradients():
+    module = BEVPolarPositionalEncoding(PolarPEConfig(), 8)
+    x = torch.randn(1, 8, 4, 4)
+    with torch.no_grad():
+        module(x)
+    module(x).sum().backward()
+    assert module.pe_projection.weight.grad is not None and module.gate_from_encoding.weight.grad is not None
+    assert module.pe_projection.weight.grad.abs().sum() > 0
+
+
+def test_cache_keyed_by_layout_and_autocast():
+    torch.manual_seed(0)
+    module = BEVPolarPositionalEncoding(PolarPEConfig(), 8)
+    x = torch.randn(2, 8, 6, 6)
+    x_last = x.contiguous(memory_format=torch.channels_last)
+    with torch.no_grad():
+        plain = module(x)
+        last = module(x_last)
+        assert module.projected_encoding(x_last)[0].is_contiguous(memory_format=torch.channels_last)
+        torch.testing.assert_close(last, plain, rtol=1e-6, atol=1e-6)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            assert module.projected_encoding(x)[0].dtype == torch.bfloat16
+        assert module.projected_encoding(x)[0].dtype == torch.float32

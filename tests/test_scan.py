@@ -367,6 +367,59 @@ def test_channel_block_policy():
 
 
 @needs_numba
+def test_thread_policy_follows_torch_and_the_work_size():
+    kernels = _numba_module()
+    per_thread = kernels.MIN_ELEMENTS_PER_THREAD
+    pool = kernels.numba.config.NUMBA_NUM_THREADS
+    assert kernels.threads_for(2 * 4096 * 64, torch_threads=8) == 1  # the batch-1 scan: one thread
+    assert kernels.threads_for(0, torch_threads=8) == 1
+    assert kernels.threads_for(64 * per_thread, torch_threads=1) == 1  # a DataLoader worker
+    assert kernels.threads_for(64 * per_thread, torch_threads=2) == min(2, pool)
+    assert kernels.threads_for(3 * per_thread - 1, torch_threads=64) == min(2, pool)
+    assert kernels.threads_for(10 ** 12, torch_threads=10 ** 6) == pool
+
+
+@needs_numba
+@pytest.mark.parametrize("torch_threads", [1, 2])
+def test_numba_scan_leaves_torch_thread_count_alone(torch_threads):
+    # Under numba's OpenMP layer numba.set_num_threads also sets torch's (OpenMP's) count; the
+    # scan must hand it back, or a DataLoader worker's set_num_threads(1) is silently undone.
+    kernels = _numba_module()
+    previous = torch.get_num_threads()
+    large = (2, kernels.MIN_ELEMENTS_PER_THREAD // 8, 16)  # enough work for two threads
+    try:
+        torch.set_num_threads(torch_threads)
+        with scan_backend("numba"):
+            for shape in ((2, 64, 8), large):
+                a = _gates("uniform", shape).float().requires_grad_(True)
+                diagonal_scan(a, torch.ones_like(a)).sum().backward()
+                assert torch.get_num_threads() == torch_threads
+    finally:
+        torch.set_num_threads(previous)
+
+
+@needs_numba
+def test_numba_results_independent_of_thread_count():
+    kernels = _numba_module()
+    shape = (3, kernels.MIN_ELEMENTS_PER_THREAD // 24, 16)
+    a = _gates("uniform", shape).float().requires_grad_(True)
+    u = _inputs(shape).float().requires_grad_(True)
+    g = _inputs(shape, seed=5).float()
+    previous = torch.get_num_threads()
+    results = []
+    try:
+        with scan_backend("numba"):
+            for threads in (1, 2):
+                torch.set_num_threads(threads)
+                out = diagonal_scan(a, u)
+                results.append((out, *torch.autograd.grad(out, (a, u), g)))
+    finally:
+        torch.set_num_threads(previous)
+    for got, want in zip(*results):
+        assert torch.equal(got, want)
+
+
+@needs_numba
 @pytest.mark.parametrize("gate_kind", ["uniform", "zero", "near_one"])
 def test_backward_reference_matches_autograd_through_reference(gate_kind):
     # Checks the plain reference itself against autograd through the forward reference loop.

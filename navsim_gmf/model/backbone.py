@@ -84,6 +84,11 @@ class BackboneConfig:
     # outputs): the last fusion stage then creates no camera-only parameters, which would get no
     # gradient and break DDP without find_unused_parameters; `image_feature` is still returned.
     use_image_feature: bool = False
+    # Run both encoders, the fusion stages and the FPN in channels-last memory layout (the values are
+    # the same; only the strides differ). On CPU, oneDNN's convolutions, max-pooling and the
+    # depthwise convolutions of BEV-SSM are faster channels-last, and the fusion stages' per-cell
+    # LayerNorms and scans then read the channels without a transpose copy (docs/performance.md).
+    channels_last: bool = True
 
     def __post_init__(self) -> None:
         reject_non_finite(self)
@@ -248,6 +253,10 @@ class GMFBackbone(nn.Module):
         self.lateral_conv = nn.Conv2d(lidar_channels[-1], bev, kernel_size=1)
         self.top_down_conv_coarse = nn.Conv2d(bev, bev, kernel_size=3, padding=1)
         self.top_down_conv_fine = nn.Conv2d(bev, bev, kernel_size=3, padding=1)
+        if config.channels_last:
+            # Kernels in the activations' layout: with NCHW kernels oneDNN reorders a kernel on
+            # every call (ResNet-34's last stage ran 15-20 % slower at batch 1 on CPU).
+            self.to(memory_format=torch.channels_last)
 
     @staticmethod
     def _run_group(encoder: nn.Module, names: Sequence[str], x: torch.Tensor) -> torch.Tensor:
@@ -293,6 +302,9 @@ class GMFBackbone(nn.Module):
             lidar.shape[2] // self.config.bev_downsample_factor,
             lidar.shape[3] // self.config.bev_downsample_factor,
         )
+        if self.config.channels_last:
+            image = image.contiguous(memory_format=torch.channels_last)
+            lidar = lidar.contiguous(memory_format=torch.channels_last)
         image_x = self._run_group(self.image_encoder, self._image_groups[0], image)
         lidar_x = self._run_group(self.lidar_encoder, self._lidar_groups[0], lidar)
         image_pyramid: List[torch.Tensor] = []

@@ -76,6 +76,24 @@ class ChannelLayerNorm(nn.Module):
         return self.norm(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
 
 
+class PointwiseConv2d(nn.Conv2d):
+    """1x1 convolution ``(B, Cin, H, W) -> (B, Cout, H, W)`` that keeps a channels-last input
+    channels-last, computed there as one matmul over the cells' channel vectors.
+
+    Same parameters and state dict as ``nn.Conv2d(Cin, Cout, 1)``. Why: on CPU PyTorch runs a
+    channels-last 1x1 convolution through its im2col fallback and copies the result (1.4 ms for a
+    64-channel 64 x 64 map against ~0.3 ms for the matmul); NCHW inputs take the convolution.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, bias: bool = True) -> None:
+        super().__init__(in_channels, out_channels, kernel_size=1, bias=bias)
+
+    def forward(self, x: Tensor) -> Tensor:  # noqa: D102
+        if x.dim() == 4 and not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last):
+            return F.linear(x.permute(0, 2, 3, 1), self.weight.flatten(1), self.bias).permute(0, 3, 1, 2)
+        return super().forward(x)
+
+
 # ----------------------------------------------------------------------------------------------
 # Attention
 # ----------------------------------------------------------------------------------------------

@@ -344,12 +344,22 @@ def _as_numpy_scalar(value: float, like: Tensor):
     return like.numpy().dtype.type(value)
 
 
+def _numba_threads(kernels, a: Tensor):
+    """(threads for a kernel call on ``a``, the function that re-applies torch's thread count)."""
+    torch_threads = torch.get_num_threads()
+    return kernels.threads_for(a.numel(), torch_threads), lambda: torch.set_num_threads(torch_threads)
+
+
 def _numba_scan(a: Tensor, u: Tensor, tiny: float) -> Tensor:
     kernels = _numba_kernels()
     a, u = a.contiguous(), u.contiguous()
     h = torch.empty_like(u)
-    block = kernels.channel_block(a.shape[0], a.shape[2])
-    kernels.scan_forward(a.numpy(), u.numpy(), h.numpy(), _as_numpy_scalar(tiny, h), block)
+    threads, restore = _numba_threads(kernels, a)
+    block = kernels.channel_block(a.shape[0], a.shape[2], threads)
+    kernels.run_with_threads(
+        threads, kernels.scan_forward, a.numpy(), u.numpy(), h.numpy(), _as_numpy_scalar(tiny, h), block,
+        restore_threads=restore,
+    )
     return h
 
 
@@ -361,11 +371,13 @@ def _numba_scan_backward(a: Tensor, h: Tensor, grad_h: Tensor, tiny: float) -> T
     # must be fresh: autograd owns what backward returns (it may become .grad), so no reuse.
     grad_u = torch.empty_like(h)
     grad_a = torch.empty_like(h)
-    # Channels per parallel job: whole rows unless B is below numba's thread count.
-    block = kernels.channel_block(a.shape[0], a.shape[2])
-    kernels.scan_backward(
-        a.numpy(), h.numpy(), grad_h.numpy(), grad_u.numpy(), grad_a.numpy(), _as_numpy_scalar(tiny, h),
-        block,
+    threads, restore = _numba_threads(kernels, a)
+    # Channels per parallel job: whole rows unless B is below the thread count.
+    block = kernels.channel_block(a.shape[0], a.shape[2], threads)
+    kernels.run_with_threads(
+        threads, kernels.scan_backward,
+        a.numpy(), h.numpy(), grad_h.numpy(), grad_u.numpy(), grad_a.numpy(), _as_numpy_scalar(tiny, h), block,
+        restore_threads=restore,
     )
     return grad_a, grad_u
 

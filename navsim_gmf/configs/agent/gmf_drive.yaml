@@ -204,6 +204,7 @@ config:
     bev_upsample_factor: 2
     bev_downsample_factor: 4
     use_image_feature: false
+    channels_last: true
   neck:
     bev_channels: null
     bev_token_height: null

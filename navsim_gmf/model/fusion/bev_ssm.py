@@ -36,7 +36,7 @@ from navsim_gmf.model.fusion.scan_orders import (
     zigzag_order,
 )
 from navsim_gmf.common.validation import reject_non_finite
-from navsim_gmf.ops.numerics import ChannelLayerNorm, compute_dtype
+from navsim_gmf.ops.numerics import ChannelLayerNorm, PointwiseConv2d, compute_dtype
 
 PATH_IDENTITY = "identity"
 PATH_RASTER = "raster"
@@ -97,16 +97,16 @@ class BEVSSMConfig:
 
 
 class DepthwiseConv2d(nn.Conv2d):
-    """Depthwise convolution computed in channels-last memory layout, returned contiguous (NCHW).
+    """Depthwise convolution computed in channels-last memory layout, returned channels-last.
 
     On CPU, PyTorch's NCHW depthwise kernel is 20-70x slower than its channels-last one at batch 1
     (64 x 64 x 64, measured: 6.5 ms vs 0.09 ms, 22 ms vs 0.34 ms with dilation 2), and the fusion
-    stages run dozens of these per forward; the two layout copies cost ~0.1 ms each.
+    stages run dozens of these per forward. The output stays channels-last: the backbone runs
+    channels-last (BackboneConfig.channels_last), and converting back would cost a copy per call.
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # noqa: D102
-        out = super().forward(x.contiguous(memory_format=torch.channels_last))
-        return out.contiguous()
+        return super().forward(x.contiguous(memory_format=torch.channels_last))
 
 
 def depthwise_conv(channels: int, kernel_size: int, dilation: int = 1) -> nn.Conv2d:
@@ -121,7 +121,7 @@ class DepthwiseSeparableConv(nn.Module):
     def __init__(self, channels: int, kernel_size: int) -> None:
         super().__init__()
         self.depthwise = depthwise_conv(channels, kernel_size)
-        self.pointwise = nn.Conv2d(channels, channels, kernel_size=1)
+        self.pointwise = PointwiseConv2d(channels, channels)
         self.norm = ChannelLayerNorm(channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -134,7 +134,7 @@ class MultiScaleConv(nn.Module):
     def __init__(self, channels: int, kernel_size: int, dilations: Tuple[int, ...]) -> None:
         super().__init__()
         self.branches = nn.ModuleList(depthwise_conv(channels, kernel_size, r) for r in dilations)
-        self.pointwise = nn.Conv2d(channels, channels, kernel_size=1)
+        self.pointwise = PointwiseConv2d(channels, channels)
         self.norm = ChannelLayerNorm(channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

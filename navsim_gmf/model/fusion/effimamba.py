@@ -23,7 +23,7 @@ from torch import nn
 
 from navsim_gmf.model.fusion.aware_ssm import PATTERN_RASTER, AwareSSM, AwareSSMConfig
 from navsim_gmf.model.fusion.bev_ssm import depthwise_conv
-from navsim_gmf.ops.numerics import ChannelLayerNorm
+from navsim_gmf.ops.numerics import ChannelLayerNorm, PointwiseConv2d
 from navsim_gmf.model.fusion.scan_orders import (
     ATROUS_STRIDE,
     LINE_AXES,
@@ -98,7 +98,7 @@ class EfficientMambaBlock(nn.Module):
         self.norm = ChannelLayerNorm(channels)
         self.ssm = AwareSSM(config.ssm, channels)
         self.conv_depthwise = depthwise_conv(channels, config.kernel_size)
-        self.conv_pointwise = nn.Conv2d(channels, channels, kernel_size=1)
+        self.conv_pointwise = PointwiseConv2d(channels, channels)
         hidden = max(channels // config.se_reduction, config.se_min_hidden)
         self.se_ssm = SqueezeExcite(channels, hidden)
         self.se_conv = SqueezeExcite(channels, hidden)

@@ -36,6 +36,7 @@ from navsim_gmf.model.fusion.channel_attention import ChannelAttentionAlign
 from navsim_gmf.model.fusion.cross_attention import GatedCrossAttention
 from navsim_gmf.model.fusion.effimamba import EfficientMambaBlock
 from navsim_gmf.model.fusion.hca import HierarchicalDeformableCrossAttention
+from navsim_gmf.ops.numerics import PointwiseConv2d
 
 
 @dataclass
@@ -100,7 +101,7 @@ class GatedFusionStage(FusionStage):
         self.cross_attention = cross_attention
         self.bev_blocks = bev_blocks
         self.hca = hca
-        self.out_proj = nn.Conv2d(lidar_channels, lidar_channels, kernel_size=1)
+        self.out_proj = PointwiseConv2d(lidar_channels, lidar_channels)
         # Only created when something reads the camera output: it would get no gradient otherwise.
         use_feedback = config.image_feedback and image_output_used
         self.image_feedback = nn.Linear(lidar_channels, image_channels) if use_feedback else None

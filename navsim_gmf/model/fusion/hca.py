@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from navsim_gmf.ops.numerics import Float32LayerNorm, compute_dtype
+from navsim_gmf.ops.numerics import Float32LayerNorm, PointwiseConv2d, compute_dtype
 from navsim_gmf.ops.deformable import GRID_SCALE, GRID_SHIFT, flatten_levels, ms_deform_attn
 from navsim_gmf.geometry import CELL_CENTRE, NAVSIM_EXTENT_M, NAVSIM_GEOMETRY, fill_unset
 from navsim_gmf.common.validation import reject_non_finite, set_fields
@@ -206,7 +206,7 @@ class HierarchicalDeformableCrossAttention(nn.Module):
         self.levels_used = min(config.num_levels, len(self.level_channels))
         used_channels = self.level_channels[-self.levels_used :]
         heads, points = config.num_heads, config.num_points
-        self.value_proj = nn.ModuleList(nn.Conv2d(c, embed_dim, kernel_size=1) for c in used_channels)
+        self.value_proj = nn.ModuleList(PointwiseConv2d(c, embed_dim) for c in used_channels)
         self.level_embed = nn.Parameter(torch.randn(self.levels_used, embed_dim) * LEVEL_EMBED_INIT_STD)
         self.sampling_offsets = nn.Linear(query_channels, heads * self.levels_used * points * 2)
         self.attention_logits = nn.Linear(query_channels, heads * self.levels_used * points)

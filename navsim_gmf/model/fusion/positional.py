@@ -32,7 +32,7 @@ from torch import nn
 
 from navsim_gmf.geometry import CELL_CENTRE, NAVSIM_EXTENT_M, NAVSIM_GEOMETRY, fill_unset
 from navsim_gmf.common.validation import reject_non_finite, set_fields
-from navsim_gmf.ops.numerics import compute_dtype
+from navsim_gmf.ops.numerics import PointwiseConv2d, compute_dtype
 
 # Each frequency group holds (distance sin, angle sin, distance cos, angle cos).
 CHANNELS_PER_FREQUENCY = 4
@@ -226,11 +226,13 @@ class BEVPolarPositionalEncoding(nn.Module):
             raise ValueError(f"channels must be a positive multiple of {CHANNELS_PER_FREQUENCY}, got {channels}")
         self.config = config
         self.channels = channels
-        self.pe_projection = nn.Conv2d(channels, channels, kernel_size=1)
-        self.gate_from_features = nn.Conv2d(channels, channels, kernel_size=1)
-        self.gate_from_encoding = nn.Conv2d(channels, channels, kernel_size=1, bias=False)
+        self.pe_projection = PointwiseConv2d(channels, channels)
+        self.gate_from_features = PointwiseConv2d(channels, channels)
+        self.gate_from_encoding = PointwiseConv2d(channels, channels, bias=False)
         nn.init.constant_(self.gate_from_features.bias, config.gate_bias_init)
         self._cached_sizes: Dict[Tuple[int, int], str] = {}
+        # Inference cache of projected_encoding: key -> (weights version, p, W_p p).
+        self._projection_cache: Dict[Tuple, Tuple[Tuple[int, ...], torch.Tensor, torch.Tensor]] = {}
 
     def encoding(self, height: int, width: int, device: torch.device) -> torch.Tensor:
         """The fixed encoding ``(C, H, W)`` float32, computed once per size and kept as a buffer.
@@ -259,13 +261,43 @@ class BEVPolarPositionalEncoding(nn.Module):
             setattr(self, name, pe)
         return pe
 
+    def _weights_version(self) -> Tuple[int, ...]:
+        """Changes whenever a weight the projected encoding depends on is replaced or updated in place
+        (optimizer steps and load_state_dict write in place, which bumps a tensor's version)."""
+        tensors = (self.pe_projection.weight, self.pe_projection.bias, self.gate_from_encoding.weight)
+        return tuple(v for t in tensors for v in (t.data_ptr(), t._version))
+
+    def projected_encoding(self, x: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """``(p, W_p p)``, each ``(1, C, H, W)`` in x's memory layout, for the grid of ``x (B, C, H, W)``.
+
+        Both depend on the weights only, not on x. Without autograd (inference) they are computed
+        once per grid, device, dtype and layout and reused until a weight changes.
+        """
+        channels_last = x.shape[2] * x.shape[3] > 1 and x.is_contiguous(memory_format=torch.channels_last)
+        layout = torch.channels_last if channels_last else torch.contiguous_format
+        device_type = x.device.type
+        autocast = torch.get_autocast_dtype(device_type) if torch.is_autocast_enabled(device_type) else None
+        key = (x.shape[2], x.shape[3], x.device, self.pe_projection.weight.dtype, channels_last, autocast)
+        cacheable = not torch.is_grad_enabled()
+        if cacheable:
+            cached = self._projection_cache.get(key)
+            if cached is not None and cached[0] == self._weights_version():
+                return cached[1], cached[2]
+        pe = self.encoding(x.shape[2], x.shape[3], x.device)[None]
+        pe = pe.to(self.pe_projection.weight.dtype).contiguous(memory_format=layout)
+        projected = self.pe_projection(pe)
+        encoding_logits = self.gate_from_encoding(projected)
+        if cacheable:
+            self._projection_cache.clear()  # one entry: a model infers at one grid per block
+            self._projection_cache[key] = (self._weights_version(), projected, encoding_logits)
+        return projected, encoding_logits
+
     def forward(self, x: torch.Tensor, return_gate: bool = False):
         """``x (B, C, H, W) -> (B, C, H, W)``; with ``return_gate`` also the gate ``(B, C, H, W)``."""
         if x.dim() != 4 or x.shape[1] != self.channels:
             raise ValueError(f"expected (B, {self.channels}, H, W), got {tuple(x.shape)}")
-        pe = self.encoding(x.shape[2], x.shape[3], x.device)[None]
-        projected = self.pe_projection(pe.to(self.pe_projection.weight.dtype))
-        logits = self.gate_from_features(x) + self.gate_from_encoding(projected)
+        projected, encoding_logits = self.projected_encoding(x)
+        logits = self.gate_from_features(x) + encoding_logits
         compute = compute_dtype(x)
         gate = torch.sigmoid(logits.to(compute))
         out = (x.to(compute) + gate * projected.to(compute)).to(x.dtype)

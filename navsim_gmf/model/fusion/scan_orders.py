@@ -143,8 +143,11 @@ def sequences_to_grid(
     elif inverses.dim() == 1:
         inverses = inverses[None]
     inverses = inverses.to(seqs.device)  # (P, L)
-    index = inverses[:, None, :, None].expand(num_orders, batch, length, channels)
-    restored = torch.gather(seqs, 2, index)  # (P, B, H*W, C) in grid order
+    # Whole C-vectors move, so one row gather over the flattened (P * B * L, C) rows; torch.gather
+    # with an index expanded over C was 7x slower on CPU.
+    row_offsets = torch.arange(num_orders * batch, device=seqs.device).view(num_orders, batch, 1) * length
+    rows = (inverses[:, None, :] + row_offsets).reshape(-1)
+    restored = seqs.reshape(-1, channels).index_select(0, rows).view(num_orders, batch, length, channels)
     return restored.transpose(2, 3).reshape(num_orders, batch, channels, height, width)
 
 
