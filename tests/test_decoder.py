@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from navsim_gmf.model.planner.anchors import kinematic_anchor_set
+from navsim_gmf.model.planner import decoder as decoder_module
 from navsim_gmf.model.planner.decoder import (
     LayerValue,
     PlannerConfig,
@@ -392,8 +393,14 @@ def test_projection_at_the_footprint_samples_like_the_dense_projection():
 
 
 @pytest.mark.parametrize("overrides", [{}, {"sampling_heads": 2, "sampling_points": 3, "learn_offsets": True}])
-def test_sampled_value_projection_plans_and_learns_like_dense(overrides):
-    # float32 (the planner's diffusion runs in float32): agreement to float rounding.
+def test_sampled_value_projection_plans_and_learns_like_dense(overrides, monkeypatch):
+    # float32 (the planner's diffusion runs in float32): agreement to float rounding. The gathered
+    # path is forced (the test's 16 x 16 map is small enough for the footprint rule to pick dense).
+    monkeypatch.setattr(decoder_module, "SAMPLED_PROJECTION_MAX_FRACTION", 1.0)
+    gathered = []
+    project_value_at = TrajectoryBEVSampler.project_value_at
+    monkeypatch.setattr(TrajectoryBEVSampler, "project_value_at",
+                        lambda self, *args: gathered.append(1) or project_value_at(self, *args))
     outputs, grads = {}, {}
     for mode in ("dense", "sampled"):
         planner = _planner(value_projection=mode, **overrides)
@@ -407,18 +414,39 @@ def test_sampled_value_projection_plans_and_learns_like_dense(overrides):
         out = planner(ego, agents, bev, tokens)
         (out.mode_trajectories.sum() + out.mode_logits.sum()).backward()
         grads[mode] = (bev.grad.clone(), planner.layers[0].bev_sampler.value_proj[0].weight.grad.clone())
+    assert gathered  # the sampled planner ran the gathered projection
     for a, b in zip(outputs["dense"], outputs["sampled"]):
         torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5)
     for a, b in zip(grads["dense"], grads["sampled"]):
         torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)
 
 
-def test_auto_value_projection_is_sampled_without_gradients_only(monkeypatch):
+def test_auto_value_projection_is_sampled_on_cpu_with_and_without_gradients():
     planner = _planner()
     assert planner.config.value_projection == "auto"
     ego, agents, bev, tokens, _ = _inputs()
     with torch.no_grad():
         assert {value.projected for value in planner.layer_values(bev, tokens)} == {False}
-    assert {value.projected for value in planner.layer_values(bev, tokens)} == {True}
+    assert {value.projected for value in planner.layer_values(bev, tokens)} == {False}
+    dense = _planner(value_projection="dense")
+    assert {value.projected for value in dense.layer_values(bev, tokens)} == {True}
     with pytest.raises(ValueError, match="value_projection"):
         _config(value_projection="sparse")
+
+
+@pytest.mark.parametrize("fraction, gathered", [(0.0, False), (1.0, True)])
+def test_sampled_projection_runs_dense_when_the_footprint_covers_much_of_the_map(monkeypatch, fraction, gathered):
+    monkeypatch.setattr(decoder_module, "SAMPLED_PROJECTION_MAX_FRACTION", fraction)
+    calls = {"at": 0, "dense": 0}
+    project_value_at, project_value = TrajectoryBEVSampler.project_value_at, TrajectoryBEVSampler.project_value
+
+    def count(name, function):
+        return lambda self, *args: calls.__setitem__(name, calls[name] + 1) or function(self, *args)
+
+    monkeypatch.setattr(TrajectoryBEVSampler, "project_value_at", count("at", project_value_at))
+    monkeypatch.setattr(TrajectoryBEVSampler, "project_value", count("dense", project_value))
+    planner = _planner(value_projection="sampled").eval()
+    ego, agents, bev, tokens, _ = _inputs()
+    with torch.no_grad():
+        planner(ego, agents, bev, tokens)
+    assert (calls["at"] > 0) == gathered and (calls["dense"] > 0) != gathered

@@ -159,3 +159,13 @@ def test_pointwise_conv_is_the_1x1_convolution(channels_last, bias):
     torch.testing.assert_close(x_fast.grad, x_plain.grad, rtol=1e-12, atol=1e-12)
     for got, want in zip(fast.parameters(), plain.parameters()):
         torch.testing.assert_close(got.grad, want.grad, rtol=1e-12, atol=1e-12)
+
+
+def test_autocast_dtype_reports_the_active_autocast():
+    from navsim_gmf.ops.numerics import autocast_dtype
+
+    assert autocast_dtype("cpu") is None
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert autocast_dtype("cpu") == torch.bfloat16
+        assert autocast_dtype("cuda") is None
+    assert autocast_dtype("cpu") is None

@@ -76,6 +76,17 @@ class ChannelLayerNorm(nn.Module):
         return self.norm(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
 
 
+def autocast_dtype(device_type: str) -> Optional[torch.dtype]:
+    """The dtype autocast casts to on ``device_type`` ("cpu", "cuda"), or None when it is off."""
+    try:  # torch >= 2.4
+        enabled = torch.is_autocast_enabled(device_type)
+    except TypeError:  # older torch: per-device functions
+        if device_type == "cpu":
+            return torch.get_autocast_cpu_dtype() if torch.is_autocast_cpu_enabled() else None
+        return torch.get_autocast_gpu_dtype() if torch.is_autocast_enabled() else None
+    return torch.get_autocast_dtype(device_type) if enabled else None
+
+
 class PointwiseConv2d(nn.Conv2d):
     """1x1 convolution ``(B, Cin, H, W) -> (B, Cout, H, W)`` that keeps a channels-last input
     channels-last, computed there as one matmul over the cells' channel vectors.

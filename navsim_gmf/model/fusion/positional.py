@@ -32,7 +32,7 @@ from torch import nn
 
 from navsim_gmf.geometry import CELL_CENTRE, NAVSIM_EXTENT_M, NAVSIM_GEOMETRY, fill_unset
 from navsim_gmf.common.validation import reject_non_finite, set_fields
-from navsim_gmf.ops.numerics import PointwiseConv2d, compute_dtype
+from navsim_gmf.ops.numerics import PointwiseConv2d, autocast_dtype, compute_dtype
 
 # Each frequency group holds (distance sin, angle sin, distance cos, angle cos).
 CHANNELS_PER_FREQUENCY = 4
@@ -275,9 +275,8 @@ class BEVPolarPositionalEncoding(nn.Module):
         """
         channels_last = x.shape[2] * x.shape[3] > 1 and x.is_contiguous(memory_format=torch.channels_last)
         layout = torch.channels_last if channels_last else torch.contiguous_format
-        device_type = x.device.type
-        autocast = torch.get_autocast_dtype(device_type) if torch.is_autocast_enabled(device_type) else None
-        key = (x.shape[2], x.shape[3], x.device, self.pe_projection.weight.dtype, channels_last, autocast)
+        key = (x.shape[2], x.shape[3], x.device, self.pe_projection.weight.dtype, channels_last,
+               autocast_dtype(x.device.type))
         cacheable = not torch.is_grad_enabled()
         if cacheable:
             cached = self._projection_cache.get(key)

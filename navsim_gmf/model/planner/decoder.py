@@ -74,6 +74,10 @@ VALUE_PROJECTIONS = (VALUE_PROJECTION_DENSE, VALUE_PROJECTION_SAMPLED, VALUE_PRO
 # 2 x 2 cells around it, widened where the position lies this close to a cell boundary so that a
 # floor rounded the other way inside grid_sample cannot leave a read cell out.
 FOOTPRINT_GUARD_CELLS = 1e-3
+# A sampled value projection whose footprint covers more than this fraction of the map's cells runs
+# the dense convolution instead: the gathered-patch matmul costs more per cell (measured crossover
+# 0.35-0.4 of a 2 x 256 x 64 x 64 map on CPU, with and without the backward).
+SAMPLED_PROJECTION_MAX_FRACTION = 0.3
 # Hidden Linear-ReLU-LayerNorm blocks of the classification branch, and hidden Linear-ReLU layers of
 # the regression branch (DiffusionDrive's plan_cls_branch / plan_reg_branch).
 CLS_HIDDEN_BLOCKS = 2
@@ -141,8 +145,10 @@ class PlannerConfig:
     status_dim: int = 0
     # The per-layer 3x3 value projection: "dense" over the whole BEV map (once per forward, as
     # DiffusionDrive), "sampled" only at the cells the bilinear samples read (per layer call:
-    # 20 modes x 8 waypoints read <= 15 % of a 64 x 64 map), "auto" = sampled when no gradient is
-    # taken (CPU scoring at batch 1), dense in training. The results agree to float rounding.
+    # 20 modes x 8 waypoints read <= 15 % of a 64 x 64 map; a call whose footprint covers more than
+    # SAMPLED_PROJECTION_MAX_FRACTION of the map runs dense), "auto" = sampled except when training
+    # on a GPU, where the scatter-add backward of the gathered patches is unmeasured and the dense
+    # convolution is cuDNN's. The results agree to float rounding, gradients included.
     value_projection: str = VALUE_PROJECTION_AUTO
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
 
@@ -395,7 +401,11 @@ class TrajectoryBEVSampler(nn.Module):
             value = value.map
         else:
             height, width = value.map.shape[-2:]
-            value = self.project_value_at(value.map, bilinear_footprint(locations, cfg.bev_range_m, height, width))
+            cells = bilinear_footprint(locations, cfg.bev_range_m, height, width)
+            if cells.numel() > SAMPLED_PROJECTION_MAX_FRACTION * batch * height * width:
+                value = self.project_value(value.map)
+            else:
+                value = self.project_value_at(value.map, cells)
         weight_logits = self.weights(query).float().view(batch, modes, heads, samples)
         with torch.autocast(device_type=query.device.type, enabled=False):
             weights = torch.softmax(weight_logits, dim=-1)
@@ -548,11 +558,12 @@ class TruncatedDiffusionPlanner(nn.Module):
 
     def layer_values(self, bev_map: torch.Tensor, bev_tokens: Optional[torch.Tensor]) -> List[LayerValue]:
         """What each layer samples: its projected (B, D, H, W) value map, computed once per forward,
-        or (value_projection sampled / auto without gradients) the shared map, projected per call
+        or (value_projection sampled, or auto unless training on a GPU) the shared map, projected per call
         where the samples read."""
         shared = self.bev_value(bev_map, bev_tokens)
         mode = self.config.value_projection
-        if mode == VALUE_PROJECTION_SAMPLED or (mode == VALUE_PROJECTION_AUTO and not torch.is_grad_enabled()):
+        gpu_training = torch.is_grad_enabled() and shared.device.type != "cpu"
+        if mode == VALUE_PROJECTION_SAMPLED or (mode == VALUE_PROJECTION_AUTO and not gpu_training):
             return [LayerValue(shared, projected=False) for _ in self.layers]
         return [LayerValue(layer.bev_sampler.project_value(shared), projected=True) for layer in self.layers]
 
