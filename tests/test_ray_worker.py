@@ -30,6 +30,7 @@ from navsim_gmf.tools.presets import preset  # noqa: E402
 pytestmark = [pytest.mark.navsim, pytest.mark.slow]
 
 RAY_THREADS = 2
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
 NUM_LOGS, FRAMES_PER_LOG = 2, 16
 IMAGE_SIZE = (270, 480)
 STEP_TIMEOUT_S = 1200
@@ -74,6 +75,10 @@ def runs(tmp_path_factory):
     package = smoke.locate_navsim(None)
     version = smoke.navsim_version(package)
     env = smoke.smoke_environment(paths, package)
+    # Ray starts its workers with OMP_NUM_THREADS=1; torch's matmuls and convolutions round
+    # differently at another thread count (plans move by ~1e-7 m, ego progress by ~1e-8), so both
+    # workers run at one thread and the comparison is about the worker, bit for bit.
+    env.update({variable: "1" for variable in THREAD_VARIABLES})
     # One checkpoint for both scoring runs: ray builds the agent in every worker process, so an
     # untrained agent would differ per process unless its weights come from a file.
     overrides = {**preset(smoke.DEFAULT_PRESET), "use_builtin_anchors": True}
