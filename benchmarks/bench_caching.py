@@ -72,7 +72,6 @@ TRANSFUSER_IMAGE_ARCHITECTURE = "resnet34"
 HUB_REVISION = "0" * 40  # any commit hash: the offline hub cache only has to be self-consistent
 HUB_WEIGHTS_FILE = "model.safetensors"
 BYTES_PER_MB = 1e6
-THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
 CACHE_SUFFIX = ".gz"
 CACHES_SUBDIR = "caches"
 
@@ -176,11 +175,6 @@ def smoke_config(args: argparse.Namespace, out: Path) -> smoke.SmokeConfig:
         preset=args.preset if args.preset in PRESETS else smoke.DEFAULT_PRESET,
         extra_agent_overrides=list(args.agent_override),
     )
-
-
-def thread_environment(torch_threads: Optional[int]) -> Dict[str, str]:
-    """Intra-op threads of torch (and MKL) in the NAVSIM processes; nothing = NAVSIM's default."""
-    return {} if torch_threads is None else {name: str(torch_threads) for name in THREAD_VARIABLES}
 
 
 def expected_samples(args: argparse.Namespace) -> int:
@@ -336,11 +330,11 @@ def run_benchmark(args: argparse.Namespace, out: Path) -> Dict[str, Summary]:
               f"({config.image_height}x{config.image_width}) in {time.monotonic() - start:.0f} s", flush=True)
     env = smoke.smoke_environment(paths, package)
     env.update(offline_timm_hub(paths.out / "hf_hub"))
-    env.update(thread_environment(args.torch_threads))
+    env.update(smoke.thread_environment(args.torch_threads))
     (template,) = [step for step in smoke.build_steps(config, paths, package, version) if step.name == "dataset_caching"]
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"[bench] NAVSIM {version} at {package}; worker {config.worker}; preset {args.preset}; OMP_NUM_THREADS "
-          f"{env.get(THREAD_VARIABLES[0], 'unset')} ({os.cpu_count()} cores); "
+          f"{env.get(smoke.THREAD_VARIABLES[0], 'unset')} ({os.cpu_count()} cores); "
           f"~{expected_samples(args)} scenes; load average {load:.2f}", flush=True)
 
     runs: List[Run] = []

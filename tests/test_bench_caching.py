@@ -34,8 +34,8 @@ def test_defaults_and_flags_parse():
     assert (args.logs, args.frames, args.repeats, args.preset, args.worker_threads) == (3, 16, 2, "none", 2)
     assert args.out == Path("/tmp/x") and args.keep
     assert bench.expected_samples(args) == 3 * 3
-    assert bench.thread_environment(None) == {}
-    assert bench.thread_environment(1) == {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    assert smoke.thread_environment(None) == {}
+    assert smoke.thread_environment(1) == {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     assert bench.parse_args(["--torch-threads", "1"]).torch_threads == 1
     for bad in (["--repeats", "0"], ["--frame-interval", "0"], ["--preset", "huge"], ["--torch-threads", "0"]):
         with pytest.raises(SystemExit):

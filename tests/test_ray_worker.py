@@ -30,7 +30,6 @@ from navsim_gmf.tools.presets import preset  # noqa: E402
 pytestmark = [pytest.mark.navsim, pytest.mark.slow]
 
 RAY_THREADS = 2
-THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
 NUM_LOGS, FRAMES_PER_LOG = 2, 16
 IMAGE_SIZE = (270, 480)
 STEP_TIMEOUT_S = 1200
@@ -78,7 +77,7 @@ def runs(tmp_path_factory):
     # Ray starts its workers with OMP_NUM_THREADS=1; torch's matmuls and convolutions round
     # differently at another thread count (plans move by ~1e-7 m, ego progress by ~1e-8), so both
     # workers run at one thread and the comparison is about the worker, bit for bit.
-    env.update({variable: "1" for variable in THREAD_VARIABLES})
+    env.update(smoke.thread_environment(1))
     # One checkpoint for both scoring runs: ray builds the agent in every worker process, so an
     # untrained agent would differ per process unless its weights come from a file.
     overrides = {**preset(smoke.DEFAULT_PRESET), "use_builtin_anchors": True}

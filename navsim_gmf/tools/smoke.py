@@ -228,6 +228,15 @@ def smoke_environment(paths: SmokePaths, package: Path) -> Dict[str, str]:
     return env
 
 
+# What caps torch's (OpenMP's) and MKL's intra-op threads in NAVSIM's processes.
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def thread_environment(torch_threads: Optional[int]) -> Dict[str, str]:
+    """Intra-op threads of torch (and MKL) in the NAVSIM processes; nothing = NAVSIM's default."""
+    return {} if torch_threads is None else {name: str(torch_threads) for name in THREAD_VARIABLES}
+
+
 def log_names(config: SmokeConfig) -> List[str]:
     from navsim_gmf.tools.synth import LOG_NAME_FORMAT
 
