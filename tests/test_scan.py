@@ -297,10 +297,10 @@ def _run_kernel_backward(a: torch.Tensor, h: torch.Tensor, grad_h: torch.Tensor,
     return grad_u, grad_a
 
 
-# Lengths around the staging chunk (STAGE_BYTES / (D * 8) rows in float64: 512 at D=8, 64 at
+# Lengths around the staging chunk (STAGE_BYTES / (D * 8) rows in float64: 2048 at D=8, 256 at
 # D=64), widths below, at and around the 16-channel block unit, B=1 (rows split across threads).
-KERNEL_SHAPES = [(1, 1, 1), (2, 1, 5), (1, 2, 3), (3, 7, 70), (1, 300, 70), (2, 511, 8), (2, 512, 8),
-                 (1, 513, 8), (2, 129, 64), (1, 65, 17), (4, 33, 16), (2, 4097, 5)]
+KERNEL_SHAPES = [(1, 1, 1), (2, 1, 5), (1, 2, 3), (3, 7, 70), (1, 300, 70), (2, 2047, 8), (2, 2048, 8),
+                 (1, 2049, 8), (2, 257, 64), (1, 65, 17), (4, 33, 16), (2, 4097, 5)]
 
 
 @needs_numba
@@ -319,6 +319,18 @@ def test_numba_backward_kernel_matches_reference_float64(gate_kind, shape):
     assert (got_a[:, 0] == 0).all()  # a_0 is never read
     if shape[1] == 1:
         assert torch.equal(got_u, grad_h)
+
+
+@needs_numba
+@pytest.mark.parametrize("width", [8, 64])
+def test_kernel_shapes_straddle_a_staging_chunk(width):
+    # The float64 backward test above must cross a chunk boundary; STAGE_BYTES changing must not
+    # silently turn it into a one-chunk test.
+    kernels = _numba_module()
+    itemsize = torch.empty((), dtype=torch.float64).element_size()
+    rows = max(kernels.STAGE_MIN_ROWS, kernels.STAGE_BYTES // (width * itemsize))
+    lengths = [length for _, length, shape_width in KERNEL_SHAPES if shape_width == width]
+    assert any(rows < length <= 2 * rows for length in lengths), (rows, lengths)
 
 
 @needs_numba

@@ -16,9 +16,10 @@ accesses one sequential stream per array (forward kernel 1.6-2x faster at B=2, D
 
 Why the backward is staged: its recurrence runs from t = L-1 down, and walking memory downwards
 was measured 1.5-3.3x slower than upwards on a 2-core AMD EPYC (same kernel, same bytes). The backward
-therefore works on chunks of rows taken from the top: it copies a chunk's gates and upstream
-gradient *upwards* into two small cache-resident buffers, runs the reverse recurrence inside
-them, then writes both gradients *upwards*. Every memory stream is ascending within a chunk.
+therefore works on chunks of rows taken from the top: it copies a chunk's upstream gradient
+*upwards* into the chunk of ``grad_u`` and its gates into one small buffer, runs the reverse
+recurrence in place in ``grad_u``'s chunk (cache-resident now), then writes ``grad_a`` upwards.
+Every memory stream is ascending within a chunk.
 
 Values whose magnitude falls below ``tiny`` are flushed to zero so that products of gates in
 (0, 1) never enter the float denormal range, where x86 arithmetic is 10-100x slower. The test is
@@ -38,9 +39,11 @@ from numba import prange
 
 # Smallest channel block when rows are split across threads: 16 float32 = one 64-byte line.
 D_BLOCK_MIN = 16
-# Bytes of each of the backward's two staging buffers per job: with the state row, ~2 x 32 KiB
-# stays in L1/L2 while a chunk's reverse recurrence runs. Chunks never have fewer rows than:
-STAGE_BYTES = 32768
+# Bytes of one backward chunk per array: the chunk of grad_u and the gate buffer (2 x 128 KiB) stay in
+# a 1 MiB L2 while the chunk's reverse recurrence runs. Backward / forward kernel at B=2, D=128, one
+# thread, L >= 4096 (docs/scan.md "Second pass"): 64 KiB chunks 2.6-3.1, 128 KiB 2.2-2.8, 256 KiB
+# 2.2-2.9, 512 KiB 3.0-3.3. Chunks never have fewer rows than:
+STAGE_BYTES = 131072
 STAGE_MIN_ROWS = 8
 
 _JIT = dict(parallel=True, cache=True, nogil=True, fastmath=False, error_model="numpy", boundscheck=False)
@@ -138,17 +141,20 @@ def _copy(out: np.ndarray, x: np.ndarray) -> None:
 
 
 @numba.njit(cache=True, nogil=True, fastmath=False, error_model="numpy", boundscheck=False)
-def _copy_flushed(out: np.ndarray, x: np.ndarray, tiny: float) -> None:
-    zero = out.dtype.type(0)
-    for i in range(out.shape[0]):
-        value = x[i]
-        out[i] = value if not (abs(value) < tiny) else zero
-
-
-@numba.njit(cache=True, nogil=True, fastmath=False, error_model="numpy", boundscheck=False)
 def _multiply(out: np.ndarray, x: np.ndarray, y: np.ndarray) -> None:
     for i in range(out.shape[0]):
         out[i] = x[i] * y[i]
+
+
+@numba.njit(cache=True, nogil=True, fastmath=False, error_model="numpy", boundscheck=False)
+def _stage(out: np.ndarray, x: np.ndarray, gate_out: np.ndarray, gates: np.ndarray, tiny: float) -> None:
+    """out = x and gate_out = flushed gates in one loop (two read streams in flight at once, one
+    pass instead of two)."""
+    zero = gate_out.dtype.type(0)
+    for i in range(out.shape[0]):
+        out[i] = x[i]
+        gate = gates[i]
+        gate_out[i] = gate if not (abs(gate) < tiny) else zero
 
 
 @numba.njit(**_JIT)
@@ -164,11 +170,11 @@ def scan_backward(
     """Reverse recurrence g_t = grad_h_t + a_{t+1} g_{t+1}; grad_u = g, grad_a_t = g_t h_{t-1}.
 
     One pass over the data, in chunks of rows taken from the top (t = L-1 down); per chunk:
-    1. upwards, stage grad_h_t and the shifted, flushed gate a_{t+1} (0 for t = L-1) into two
-       small buffers;
-    2. downwards inside the buffers (cache-resident): g_t = a_{t+1} g_{t+1} + grad_h_t, flushed,
-       with g carried across chunks in ``state``;
-    3. upwards, write grad_u_t = g_t and grad_a_t = g_t h_{t-1} (grad_a_0 = 0: h_{-1} = 0).
+    1. upwards, copy grad_h_t into grad_u_t and stage the shifted, flushed gate a_{t+1} (0 for
+       t = L-1) into a small buffer;
+    2. downwards, in place in grad_u's chunk (cache-resident after step 1):
+       g_t = a_{t+1} g_{t+1} + grad_h_t, flushed, with g carried across chunks in ``state``;
+    3. upwards, write grad_a_t = g_t h_{t-1} (grad_a_0 = 0: h_{-1} = 0).
     When a job owns whole rows, a chunk is one contiguous span of each array and steps 1 and 3
     are single loops over it. Same operations in the same order as the plain reverse loop
     (:func:`scan_backward_ref`): identical results apart from flushed tiny values.
@@ -189,7 +195,6 @@ def scan_backward(
         whole_rows = n == width  # then a chunk of rows is one contiguous span of memory
         state = np.zeros(block, dtype=h.dtype)  # g_{t+1}: zero above the last step
         gate_stage = np.empty(rows * block, dtype=h.dtype)
-        g_stage = np.empty(rows * block, dtype=h.dtype)
         end = length
         while end > 0:
             begin = max(0, end - rows)
@@ -197,47 +202,56 @@ def scan_backward(
             top = base + begin * width  # first element of the chunk
             gated = count if end < length else count - 1  # rows t of the chunk with an a_{t+1}
             first = 1 if begin == 0 else 0  # rows of the chunk from `first` on have an h_{t-1}
-            # 1. Upwards: stage grad_h_t and the flushed a_{t+1}.
+            # 1. Upwards: grad_u_t = grad_h_t, and stage the flushed a_{t+1}.
             if whole_rows:
-                span = count * width
-                _copy(g_stage[:span], grad_h_flat[top : top + span])
                 gated_span = gated * width
-                _copy_flushed(gate_stage[:gated_span], a_flat[top + width : top + width + gated_span], tiny)
+                _stage(
+                    grad_u_flat[top : top + gated_span],
+                    grad_h_flat[top : top + gated_span],
+                    gate_stage[:gated_span],
+                    a_flat[top + width : top + width + gated_span],
+                    tiny,
+                )
+                span = count * width
+                _copy(grad_u_flat[top + gated_span : top + span], grad_h_flat[top + gated_span : top + span])
             else:
-                for r in range(count):
-                    start = top + r * width
-                    _copy(g_stage[r * block : r * block + n], grad_h_flat[start : start + n])
                 for r in range(gated):
-                    start = top + (r + 1) * width
-                    _copy_flushed(gate_stage[r * block : r * block + n], a_flat[start : start + n], tiny)
+                    start = top + r * width
+                    _stage(
+                        grad_u_flat[start : start + n],
+                        grad_h_flat[start : start + n],
+                        gate_stage[r * block : r * block + n],
+                        a_flat[start + width : start + width + n],
+                        tiny,
+                    )
+                for r in range(gated, count):
+                    start = top + r * width
+                    _copy(grad_u_flat[start : start + n], grad_h_flat[start : start + n])
             if gated < count:  # t = L-1: nothing follows, so g_{L-1} = grad_h_{L-1}
                 last_gates = gate_stage[gated * block : gated * block + n]
                 for j in range(n):
                     last_gates[j] = zero
-            # 2. Downwards inside the staged chunk.
+            # 2. Downwards, in place in grad_u's chunk.
             for r in range(count - 1, -1, -1):
                 gates = gate_stage[r * block : r * block + n]
-                g_row = g_stage[r * block : r * block + n]
+                start = top + r * width
+                g_row = grad_u_flat[start : start + n]
                 for j in range(n):
                     g = gates[j] * state[j] + g_row[j]
                     g = g if not (abs(g) < tiny) else zero
                     state[j] = g
                     g_row[j] = g
-            # 3. Upwards: grad_u_t = g_t, grad_a_t = g_t h_{t-1}.
+            # 3. Upwards: grad_a_t = g_t h_{t-1}.
             if whole_rows:
                 span = count * width
                 skip = first * width
-                _copy(grad_u_flat[top : top + span], g_stage[:span])
                 previous_h = h_flat[top + skip - width : top + span - width]
-                _multiply(grad_a_flat[top + skip : top + span], g_stage[skip:span], previous_h)
+                _multiply(grad_a_flat[top + skip : top + span], grad_u_flat[top + skip : top + span], previous_h)
             else:
-                for r in range(count):
-                    start = top + r * width
-                    _copy(grad_u_flat[start : start + n], g_stage[r * block : r * block + n])
                 for r in range(first, count):
                     start = top + r * width
                     previous_h = h_flat[start - width : start - width + n]
-                    _multiply(grad_a_flat[start : start + n], g_stage[r * block : r * block + n], previous_h)
+                    _multiply(grad_a_flat[start : start + n], grad_u_flat[start : start + n], previous_h)
             if first:
                 first_row = grad_a_flat[base : base + n]
                 for j in range(n):
