@@ -231,6 +231,24 @@ def test_bev_value_map_modes():
     torch.testing.assert_close(fpn.bev_value(bev, None), fpn.bev_value(bev, tokens))
 
 
+@pytest.mark.parametrize("token_grid,map_grid", [((2, 2), (16, 16)), ((3, 5), (12, 20)), ((4, 4), (4, 4)), ((8, 8), (5, 7))])
+@pytest.mark.parametrize("memory_format", [torch.contiguous_format, torch.channels_last])
+def test_bev_value_map_matches_upsample_concat_linear_reference(token_grid, map_grid, memory_format):
+    # Upsampling by integer and odd factors, none, and down; the backbone's channels-last layout.
+    torch.manual_seed(0)
+    module = _planner().bev_value.double()
+    bev = torch.randn(2, module.proj[0].in_features - D, *map_grid, dtype=torch.float64)
+    bev = bev.contiguous(memory_format=memory_format).requires_grad_(True)
+    tokens = torch.randn(2, D, *token_grid, dtype=torch.float64, requires_grad=True)
+    got, want = module(bev, tokens), module.forward_ref(bev, tokens)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    weights = torch.randn_like(want)
+    grads = torch.autograd.grad((got * weights).sum(), (bev, tokens, module.proj[0].weight))
+    grads_ref = torch.autograd.grad((want * weights).sum(), (bev, tokens, module.proj[0].weight))
+    for grad, grad_ref in zip(grads, grads_ref):
+        torch.testing.assert_close(grad, grad_ref, rtol=1e-10, atol=1e-10)
+
+
 def test_value_projection_runs_once_per_layer_and_forward(monkeypatch):
     planner = _planner(value_projection="dense").eval()
     calls = []
@@ -369,11 +387,13 @@ def _sample_points(batch: int, range_m: float, height: int) -> torch.Tensor:
     return torch.cat([random, on_grid.expand(batch, 1, -1, -1)], dim=1)
 
 
-def test_projection_at_the_footprint_samples_like_the_dense_projection():
+@pytest.mark.parametrize("memory_format", [torch.contiguous_format, torch.channels_last])
+def test_projection_at_the_footprint_samples_like_the_dense_projection(memory_format):
+    # channels_last: the layout the backbone's maps arrive in.
     torch.manual_seed(0)
     config = _config(bev_range_m=8.0).resolved()
     sampler = TrajectoryBEVSampler(config).double()
-    bev = torch.randn(2, D, 16, 16, dtype=torch.float64)
+    bev = torch.randn(2, D, 16, 16, dtype=torch.float64).contiguous(memory_format=memory_format)
     points = _sample_points(2, 8.0, 16)
     dense = sampler.project_value(bev)
     cells = bilinear_footprint(points, 8.0, 16, 16)

@@ -267,6 +267,13 @@ class LayerValue(NamedTuple):
     projected: bool
 
 
+def bilinear_upsampling_matrix(size_in: int, size_out: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """(size_out, size_in) weights of ``F.interpolate(mode="bilinear", align_corners=False)`` along one
+    axis, taken from interpolate itself (it is separable: the 2-D map is U_rows X U_columns^T per channel)."""
+    basis = torch.eye(size_in, dtype=dtype, device=device).view(size_in, 1, size_in, 1)
+    return F.interpolate(basis, size=(size_out, 1), mode="bilinear", align_corners=False).view(size_in, size_out).T
+
+
 class PlannerBEVValue(nn.Module):
     """The BEV map the decoder layers sample, (B, D, H, W).
 
@@ -274,6 +281,13 @@ class PlannerBEVValue(nn.Module):
     (H, W), concatenated in front of it, and each cell goes through Linear(D + C_bev, D)-ReLU-LayerNorm,
     so the planner sees both the fused 8 x 8 context and the 64 x 64 FPN detail. "fpn": a 1x1 conv of
     the FPN map alone.
+
+    How "diffusiondrive" is computed: the Linear's token columns are applied at the token grid before
+    upsampling (both are linear, and bilinear upsampling mixes cells, not channels, so they commute),
+    and the upsampling runs as two small matrix products, one per axis. Same function as
+    :meth:`forward_ref` (upsample, concatenate, Linear) up to float rounding, without its (B, D, H, W)
+    upsampled copy and (B, H * W, D + C_bev) concatenation: ~14 ms of its ~25 ms on one CPU thread at
+    256 x 64 x 64.
     """
 
     def __init__(self, config: PlannerConfig) -> None:
@@ -292,12 +306,36 @@ class PlannerBEVValue(nn.Module):
         """bev_map (B, C_bev, H, W), bev_tokens (B, D, h, w) (unused in "fpn" mode) -> (B, D, H, W)."""
         if self.mode == BEV_VALUE_FPN:
             return self.proj(bev_map)
-        if bev_tokens is None:
-            raise ValueError("planner.bev_value='diffusiondrive' needs the neck's bev_tokens (B, D, h, w)")
+        tokens = self._tokens(bev_tokens).to(bev_map.dtype)
+        batch, d_tokens, token_rows, token_columns = tokens.shape
         height, width = bev_map.shape[-2:]
-        tokens = F.interpolate(bev_tokens, size=(height, width), mode="bilinear", align_corners=False)
+        linear = self.proj[0]
+        token_weight, map_weight = linear.weight[:, :d_tokens], linear.weight[:, d_tokens:]
+        # (B, h, w, D) tokens mixed by the token columns, bias included (every upsampled cell is a convex
+        # combination of token cells, so the bias passes through), then upsampled along columns and rows.
+        mixed = F.linear(tokens.permute(0, 2, 3, 1), token_weight, linear.bias)
+        column_weights = bilinear_upsampling_matrix(token_columns, width, mixed.dtype, mixed.device)  # (W, w)
+        row_weights = bilinear_upsampling_matrix(token_rows, height, mixed.dtype, mixed.device)  # (H, h)
+        mixed = torch.matmul(column_weights, mixed)  # (B, h, W, D)
+        cells = torch.matmul(row_weights, mixed.flatten(2)).view(batch * height * width, -1)  # (B * H * W, D)
+        # The map's columns added in place: a second (B * H * W, D) buffer costs its page faults at batch 1.
+        map_cells = bev_map.permute(0, 2, 3, 1).reshape(batch * height * width, -1)  # a view if channels-last
+        cells.addmm_(map_cells.to(cells.dtype), map_weight.t().to(cells.dtype))
+        cells = self.proj[2](self.proj[1](cells))  # ReLU (in place), LayerNorm
+        return cells.view(batch, height, width, -1).permute(0, 3, 1, 2)  # (B, D, H, W), channels-last in memory
+
+    def forward_ref(self, bev_map: torch.Tensor, bev_tokens: Optional[torch.Tensor]) -> torch.Tensor:
+        """Plain reference of :meth:`forward` ("diffusiondrive"): upsample, concatenate, Linear."""
+        tokens = self._tokens(bev_tokens)
+        height, width = bev_map.shape[-2:]
+        tokens = F.interpolate(tokens, size=(height, width), mode="bilinear", align_corners=False)
         cells = torch.cat([tokens.to(bev_map.dtype), bev_map], dim=1).flatten(2).transpose(1, 2)
         return self.proj(cells).transpose(1, 2).reshape(bev_map.shape[0], -1, height, width)
+
+    def _tokens(self, bev_tokens: Optional[torch.Tensor]) -> torch.Tensor:
+        if bev_tokens is None:
+            raise ValueError("planner.bev_value='diffusiondrive' needs the neck's bev_tokens (B, D, h, w)")
+        return bev_tokens
 
 
 class TrajectoryBEVSampler(nn.Module):
@@ -363,15 +401,20 @@ class TrajectoryBEVSampler(nn.Module):
         conv = self.value_proj[0]
         batch, channels, height, width = bev_value.shape
         pad_rows, pad_columns = conv.padding
-        padded = F.pad(bev_value, (pad_columns, pad_columns, pad_rows, pad_rows))
+        # Gathered from the unpadded map (zero padding by a mask) instead of F.pad: padding copies the
+        # whole map, and from a channels-last map (the backbone's layout) that copy converts the layout
+        # too (~3 ms per call at 256 x 64 x 64, 4 calls per forward); the gather reads only the patches.
+        table = bev_value.permute(0, 2, 3, 1).reshape(batch * height * width, channels)  # a view if channels-last
         sample, cell = cells // (height * width), cells % (height * width)
-        kernel_rows = torch.arange(conv.kernel_size[0], device=cells.device)
-        kernel_columns = torch.arange(conv.kernel_size[1], device=cells.device)
-        # Padded coordinates: output cell (r, c) reads padded rows r .. r + kh - 1.
-        rows = (cell // width)[:, None, None] + kernel_rows[None, :, None]
-        columns = (cell % width)[:, None, None] + kernel_columns[None, None, :]
-        patches = padded[sample[:, None, None], :, rows, columns]  # (N, kh, kw, D)
-        patches = patches.permute(0, 3, 1, 2).reshape(cells.shape[0], -1)  # (N, D * kh * kw): the weight's order
+        kernel_rows = torch.arange(conv.kernel_size[0], device=cells.device) - pad_rows
+        kernel_columns = torch.arange(conv.kernel_size[1], device=cells.device) - pad_columns
+        rows = (cell // width)[:, None, None] + kernel_rows[None, :, None]  # (N, kh, 1)
+        columns = (cell % width)[:, None, None] + kernel_columns[None, None, :]  # (N, 1, kw)
+        inside = (rows >= 0) & (rows < height) & (columns >= 0) & (columns < width)  # (N, kh, kw)
+        flat = sample[:, None, None] * (height * width) + rows.clamp(0, height - 1) * width + columns.clamp(0, width - 1)
+        patches = table.index_select(0, flat.reshape(-1))  # (N * kh * kw, D)
+        patches.index_fill_(0, (~inside).reshape(-1).nonzero().squeeze(1), 0.0)  # few rows: the map's border
+        patches = patches.view(*inside.shape, channels).permute(0, 3, 1, 2).reshape(cells.shape[0], -1)  # (N, D * kh * kw): the weight's order
         projected = F.relu(F.linear(patches, conv.weight.reshape(conv.out_channels, -1), conv.bias))
         grid = projected.new_zeros(batch, height * width, conv.out_channels)
         grid[sample, cell] = projected
