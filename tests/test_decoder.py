@@ -249,6 +249,21 @@ def test_bev_value_map_matches_upsample_concat_linear_reference(token_grid, map_
         torch.testing.assert_close(grad, grad_ref, rtol=1e-10, atol=1e-10)
 
 
+def test_bev_value_map_under_bf16_autocast_trains_like_reference():
+    # The in-place map term must not mix dtypes under autocast (Linear outputs are bf16 there).
+    torch.manual_seed(0)
+    module = _planner().bev_value
+    bev = torch.randn(2, module.proj[0].in_features - D, 16, 16).contiguous(memory_format=torch.channels_last)
+    tokens = torch.randn(2, D, 4, 4, requires_grad=True)
+    with torch.autocast("cpu", torch.bfloat16):
+        got, want = module(bev, tokens), module.forward_ref(bev, tokens)
+    torch.testing.assert_close(got.float(), want.float(), rtol=0.05, atol=0.05)
+    (grad,) = torch.autograd.grad(got.float().square().sum(), tokens)
+    (grad_ref,) = torch.autograd.grad(want.float().square().sum(), tokens)
+    assert torch.isfinite(grad).all()
+    torch.testing.assert_close(grad, grad_ref, rtol=0.1, atol=0.1)
+
+
 def test_value_projection_runs_once_per_layer_and_forward(monkeypatch):
     planner = _planner(value_projection="dense").eval()
     calls = []
