@@ -231,7 +231,9 @@ def test_bev_value_map_modes():
     torch.testing.assert_close(fpn.bev_value(bev, None), fpn.bev_value(bev, tokens))
 
 
-@pytest.mark.parametrize("token_grid,map_grid", [((2, 2), (16, 16)), ((3, 5), (12, 20)), ((4, 4), (4, 4)), ((8, 8), (5, 7))])
+@pytest.mark.parametrize(
+    "token_grid,map_grid", [((2, 2), (16, 16)), ((3, 5), (12, 20)), ((4, 4), (4, 4)), ((8, 8), (5, 7))]
+)
 @pytest.mark.parametrize("memory_format", [torch.contiguous_format, torch.channels_last])
 def test_bev_value_map_matches_upsample_concat_linear_reference(token_grid, map_grid, memory_format):
     # Upsampling by integer and odd factors, none, and down; the backbone's channels-last layout.

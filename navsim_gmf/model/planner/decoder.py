@@ -286,8 +286,8 @@ class PlannerBEVValue(nn.Module):
     upsampling (both are linear, and bilinear upsampling mixes cells, not channels, so they commute),
     and the upsampling runs as two small matrix products, one per axis. Same function as
     :meth:`forward_ref` (upsample, concatenate, Linear) up to float rounding, without its (B, D, H, W)
-    upsampled copy and (B, H * W, D + C_bev) concatenation: ~14 ms of its ~25 ms on one CPU thread at
-    256 x 64 x 64.
+    upsampled copy, its layout conversion and the (B, H * W, D + C_bev) concatenation: ~18 -> ~4 ms
+    at batch 1 on one CPU thread at 256 x 64 x 64.
     """
 
     def __init__(self, config: PlannerConfig) -> None:
@@ -411,10 +411,12 @@ class TrajectoryBEVSampler(nn.Module):
         rows = (cell // width)[:, None, None] + kernel_rows[None, :, None]  # (N, kh, 1)
         columns = (cell % width)[:, None, None] + kernel_columns[None, None, :]  # (N, 1, kw)
         inside = (rows >= 0) & (rows < height) & (columns >= 0) & (columns < width)  # (N, kh, kw)
-        flat = sample[:, None, None] * (height * width) + rows.clamp(0, height - 1) * width + columns.clamp(0, width - 1)
+        rows_in, columns_in = rows.clamp(0, height - 1), columns.clamp(0, width - 1)
+        flat = sample[:, None, None] * (height * width) + rows_in * width + columns_in
         patches = table.index_select(0, flat.reshape(-1))  # (N * kh * kw, D)
         patches.index_fill_(0, (~inside).reshape(-1).nonzero().squeeze(1), 0.0)  # few rows: the map's border
-        patches = patches.view(*inside.shape, channels).permute(0, 3, 1, 2).reshape(cells.shape[0], -1)  # (N, D * kh * kw): the weight's order
+        patches = patches.view(*inside.shape, channels).permute(0, 3, 1, 2)
+        patches = patches.reshape(cells.shape[0], -1)  # (N, D * kh * kw): the weight's order
         projected = F.relu(F.linear(patches, conv.weight.reshape(conv.out_channels, -1), conv.bias))
         grid = projected.new_zeros(batch, height * width, conv.out_channels)
         grid[sample, cell] = projected
