@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from navsim_gmf.common.validation import reject_non_finite
+from navsim_gmf.ops.dropout import CounterDropout
 from navsim_gmf.ops.numerics import (
     SINE_CHANNEL_GROUPS_2D,
     Float32LayerNorm,
@@ -89,8 +90,10 @@ class GatedCrossAttention(nn.Module):
         self.key_proj = nn.Linear(image_channels, channels)
         self.value_proj = nn.Linear(image_channels, channels)
         self.out_proj = nn.Linear(channels, channels)
-        self.out_dropout = nn.Dropout(config.dropout)
-        self.attention_dropout = nn.Dropout(config.dropout)
+        # Counter-based on CPU: the stage-1 attention weights are 8.4 M values per sample, and
+        # torch's CPU Bernoulli draws cost ~9 ns each (ops/dropout.py).
+        self.out_dropout = CounterDropout(config.dropout)
+        self.attention_dropout = CounterDropout(config.dropout)
         self.gate = nn.Linear(2 * channels, channels)
 
     def forward(

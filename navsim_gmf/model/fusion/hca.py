@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from navsim_gmf.ops.numerics import Float32LayerNorm, PointwiseConv2d, compute_dtype
+from navsim_gmf.ops.dropout import CounterDropout
 from navsim_gmf.ops.deformable import GRID_SCALE, GRID_SHIFT, flatten_levels, ms_deform_attn
 from navsim_gmf.geometry import CELL_CENTRE, NAVSIM_EXTENT_M, NAVSIM_GEOMETRY, fill_unset
 from navsim_gmf.common.validation import reject_non_finite, set_fields
@@ -212,7 +213,7 @@ class HierarchicalDeformableCrossAttention(nn.Module):
         self.attention_logits = nn.Linear(query_channels, heads * self.levels_used * points)
         self.reference = nn.Linear(query_channels, 2)
         self.out_proj = nn.Linear(embed_dim, query_channels)
-        self.dropout = nn.Dropout(config.dropout)
+        self.dropout = CounterDropout(config.dropout)  # ops/dropout.py: fast on CPU
         self.norm = Float32LayerNorm(query_channels)
         self._reset_parameters()
 

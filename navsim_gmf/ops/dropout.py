@@ -1,0 +1,153 @@
+"""Counter-based dropout: the mask is a hash of (seed, element index), computed on the fly.
+
+    keep_i = (splitmix64(seed, i) >> (64 - KEEP_BITS)) < round((1 - p) * 2^KEEP_BITS)
+    out_i  = x_i * (1 / (1 - p) if keep_i else 0)          i = flat index of x (C order)
+
+Why not ``nn.Dropout``: on CPU torch draws every mask element through its Bernoulli sampler, ~9 ns
+per element at 2 threads (F.dropout of the (2, 8, 4096, 256) stage-1 attention weights of a batch-2
+training step: 155 ms; this kernel 13 ms), stores the mask as a float tensor of the input's size
+and reads it again in the backward. A counter-based mask (the scheme of Philox in cuRAND and JAX)
+is recomputed in the backward from the seed, so nothing is stored.
+
+``seed`` is drawn from torch's default CPU generator at each call, so ``torch.manual_seed`` makes a
+run reproducible and successive calls draw different masks. The draws differ from torch's: a
+seeded CPU run does not repeat the masks of ``nn.Dropout`` (nor of a CUDA run, where
+:class:`CounterDropout` is ``nn.Dropout``). The keep probability is exact to 2^-KEEP_BITS, the
+resolution of float32 ``torch.rand``.
+
+SplitMix64 of a counter is SplitMix64's own output sequence (it passes BigCrush); every call starts
+it at a fresh 63-bit random state.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
+
+from navsim_gmf.ops.scan import _LazyKernels
+
+__all__ = [
+    "CounterDropout",
+    "KEEP_BITS",
+    "counter_dropout",
+    "counter_dropout_ref",
+    "counter_dropout_supported",
+    "keep_mask_ref",
+    "keep_threshold",
+    "splitmix64_ref",
+]
+
+# Bits of the hash compared against the keep threshold (float32's 24-bit mantissa, as torch.rand).
+KEEP_BITS = 24
+HASH_BITS = 64
+_HASH_MASK = (1 << HASH_BITS) - 1
+# SplitMix64's constants, as in ops/_dropout_numba.py (written out again so that the reference
+# does not depend on the kernel module).
+_GAMMA, _MUL_1, _MUL_2 = 0x9E3779B97F4A7C15, 0xBF58476D1CE4E5B9, 0x94D049BB133111EB
+_SHIFT_1, _SHIFT_2, _SHIFT_3 = 30, 27, 31
+_SUPPORTED_DTYPES = (torch.float32, torch.float64)
+
+_numba_kernels = _LazyKernels("navsim_gmf.ops._dropout_numba")
+
+
+def keep_threshold(p: float) -> int:
+    """Hashes whose top KEEP_BITS bits are below this are kept: round((1 - p) * 2^KEEP_BITS)."""
+    if not 0.0 <= p < 1.0:
+        raise ValueError(f"dropout probability must be in [0, 1), got {p}")
+    return round((1.0 - p) * (1 << KEEP_BITS))
+
+
+def splitmix64_ref(seed: int, index: int) -> int:
+    """The ``index``-th output (from 0) of SplitMix64 started at state ``seed``, in Python integers."""
+    z = (seed + (index + 1) * _GAMMA) & _HASH_MASK
+    z = ((z ^ (z >> _SHIFT_1)) * _MUL_1) & _HASH_MASK
+    z = ((z ^ (z >> _SHIFT_2)) * _MUL_2) & _HASH_MASK
+    return z ^ (z >> _SHIFT_3)
+
+
+def keep_mask_ref(numel: int, seed: int, p: float) -> Tensor:
+    """``(numel,)`` bool keep mask, vectorised in numpy's wrapping uint64 arithmetic (reference)."""
+    z = np.uint64(seed) + (np.arange(numel, dtype=np.uint64) + np.uint64(1)) * np.uint64(_GAMMA)
+    z = (z ^ (z >> np.uint64(_SHIFT_1))) * np.uint64(_MUL_1)
+    z = (z ^ (z >> np.uint64(_SHIFT_2))) * np.uint64(_MUL_2)
+    z = z ^ (z >> np.uint64(_SHIFT_3))
+    return torch.from_numpy((z >> np.uint64(HASH_BITS - KEEP_BITS)) < np.uint64(keep_threshold(p)))
+
+
+def _scale(p: float) -> float:
+    return 1.0 / (1.0 - p)
+
+
+def counter_dropout_ref(x: Tensor, p: float, seed: int) -> Tensor:
+    """Plain reference of :func:`counter_dropout` (differentiable through torch's own ops)."""
+    keep = keep_mask_ref(x.numel(), seed, p).reshape(x.shape).to(x.device)
+    factor = torch.where(keep, torch.tensor(_scale(p), dtype=x.dtype), torch.tensor(0.0, dtype=x.dtype))
+    return x * factor
+
+
+def counter_dropout_supported(x: Tensor) -> bool:
+    """Whether the numba kernel takes ``x``: a float32 / float64 CPU tensor, numba importable."""
+    return x.device.type == "cpu" and x.dtype in _SUPPORTED_DTYPES and _numba_kernels() is not None
+
+
+def _masked_scale(x: Tensor, p: float, seed: int) -> Tensor:
+    kernels = _numba_kernels()
+    x = x.contiguous()
+    out = torch.empty_like(x, memory_format=torch.contiguous_format)
+    torch_threads = torch.get_num_threads()
+    threads = kernels.threads_for(x.numel(), torch_threads)
+    dtype = x.numpy().dtype.type
+    kernels.run_with_threads(
+        threads, kernels.masked_scale,
+        x.reshape(-1).numpy(), out.reshape(-1).numpy(), np.uint64(seed), np.uint64(HASH_BITS - KEEP_BITS),
+        np.uint64(keep_threshold(p)), dtype(_scale(p)), threads,
+        restore_threads=lambda: torch.set_num_threads(torch_threads),
+    )
+    return out
+
+
+class _CounterDropout(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: Tensor, p: float, seed: int) -> Tensor:  # type: ignore[override]
+        ctx.p, ctx.seed = p, seed
+        return _masked_scale(x, p, seed)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad: Tensor):  # type: ignore[override]
+        return _masked_scale(grad, ctx.p, ctx.seed), None, None
+
+
+def draw_seed() -> int:
+    """A fresh seed from torch's default CPU generator (what ``torch.manual_seed`` controls)."""
+    return int(torch.empty((), dtype=torch.int64).random_())
+
+
+def counter_dropout(x: Tensor, p: float, seed: Optional[int] = None) -> Tensor:
+    """Counter-based dropout of a float32 / float64 CPU tensor (module docstring); any shape and
+    layout, returned contiguous. ``seed`` defaults to a fresh draw (:func:`draw_seed`)."""
+    if not counter_dropout_supported(x):
+        raise ValueError(
+            f"counter_dropout takes float32 / float64 CPU tensors with numba importable, got {x.dtype} on {x.device}"
+        )
+    keep_threshold(p)  # validates p
+    return _CounterDropout.apply(x, p, draw_seed() if seed is None else seed)
+
+
+class CounterDropout(nn.Dropout):
+    """``nn.Dropout`` whose CPU float32 / float64 training draws are counter-based (module doc).
+
+    Elsewhere (CUDA, half precision, numba missing, ``inplace``) it is ``nn.Dropout`` itself, so a
+    GPU run keeps torch's fused dropout. Same constructor, no parameters, no state-dict entries.
+    """
+
+    def forward(self, x: Tensor) -> Tensor:  # noqa: D102
+        if not self.training or self.p == 0.0:
+            return x
+        if self.inplace or self.p >= 1.0 or not counter_dropout_supported(x):
+            return super().forward(x)
+        return counter_dropout(x, self.p)
