@@ -8,6 +8,7 @@ import pytest
 import torch
 from torch import nn
 
+from navsim_gmf.ops.dropout import CounterDropout
 from navsim_gmf.ops.numerics import (
     ChannelLayerNorm,
     Float32LayerNorm,
@@ -94,6 +95,20 @@ def test_attention_dropout_acts_on_the_weights_in_training_only():
     expected = nn.functional.dropout(weights, 0.5, training=True) @ v
     torch.testing.assert_close(train_out, expected)
 
+
+
+def test_scaled_query_path_equals_mha_arithmetic_under_the_same_dropout_draws():
+    # fused=True with dropout active takes the explicit path but scales q instead of the scores.
+    q, k, v = (split_heads(_randn(2, length, 8, seed=seed, dtype=torch.float64), 2)
+               for seed, length in ((0, 9), (1, 6), (2, 6)))
+    dropout = CounterDropout(0.3).train()
+    torch.manual_seed(1)
+    scaled, scaled_weights = attention_float32(q, k, v, dropout)
+    torch.manual_seed(1)
+    exact, exact_weights = attention_float32(q, k, v, dropout, fused=False)
+    assert not torch.equal(scaled, attention_ref(q, k, v))  # dropout acted
+    torch.testing.assert_close(scaled_weights, exact_weights, rtol=0.0, atol=1e-15)
+    torch.testing.assert_close(scaled, exact, rtol=0.0, atol=1e-14)
 
 def test_sine_embedding_values():
     embed = sine_embedding(torch.tensor([[0.0, 0.5]]), 4)

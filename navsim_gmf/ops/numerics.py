@@ -134,9 +134,11 @@ def attention_float32(
     :param dropout: an ``nn.Dropout`` on the attention weights (a module, so every random draw of
         the model belongs to one); only active in training mode.
     :param key_padding_mask: (B, Lk), True = ignore that key.
-    :param fused: use PyTorch's fused SDPA kernel when no weights are needed, no dropout is active
-        and there is no mask; False always takes the explicit path, whose arithmetic is
-        ``nn.MultiheadAttention``'s (what DiffusionDrive-parity needs bit for bit).
+    :param fused: the caller does not need ``nn.MultiheadAttention``'s arithmetic: PyTorch's fused
+        SDPA kernel runs when no dropout is active and there is no mask, and otherwise the explicit
+        path scales the (small) queries instead of dividing the (Lq x Lk) scores, a pass over the
+        score matrix less in the forward and in the backward. False always takes the explicit path
+        with MHA's arithmetic (what DiffusionDrive-parity needs bit for bit).
     :return: (attended (B, heads, Lq, d) in the compute dtype, weights (B, heads, Lq, Lk) or None when
         the fused kernel ran).
     """
@@ -145,7 +147,10 @@ def attention_float32(
         q, k, v = float32_or_wider(q), float32_or_wider(k), float32_or_wider(v)
         if fused and not dropout_active and key_padding_mask is None:
             return F.scaled_dot_product_attention(q, k, v), None
-        scores = q @ k.transpose(-2, -1) / math.sqrt(q.shape[-1])
+        if fused:
+            scores = (q * (1.0 / math.sqrt(q.shape[-1]))) @ k.transpose(-2, -1)
+        else:
+            scores = q @ k.transpose(-2, -1) / math.sqrt(q.shape[-1])
         if key_padding_mask is not None:
             scores = scores.masked_fill(key_padding_mask[:, None, None, :], float("-inf"))
         weights = torch.softmax(scores, dim=-1)
