@@ -84,7 +84,8 @@ def test_kernel_result_does_not_depend_on_the_split():
     for jobs in (1, 3, 7, 64):
         out = np.empty_like(x)
         kernels.masked_scale(
-            x, out, np.uint64(5), np.uint64(64 - KEEP_BITS), np.uint64(keep_threshold(0.2)), np.float32(1.25), jobs
+            x, out, np.uint64(5), np.uint64(64 - KEEP_BITS), np.uint64(keep_threshold(0.2)), np.float32(1.25),
+            x.size, 0, 0, jobs,
         )
         outs.append(out)
     for out in outs[1:]:

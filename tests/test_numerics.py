@@ -98,10 +98,10 @@ def test_attention_dropout_acts_on_the_weights_in_training_only():
 
 
 def test_scaled_query_path_equals_mha_arithmetic_under_the_same_dropout_draws():
-    # fused=True with dropout active takes the explicit path but scales q instead of the scores.
+    # fused=True with torch's dropout active takes the explicit path but scales q, not the scores.
     q, k, v = (split_heads(_randn(2, length, 8, seed=seed, dtype=torch.float64), 2)
                for seed, length in ((0, 9), (1, 6), (2, 6)))
-    dropout = CounterDropout(0.3).train()
+    dropout = nn.Dropout(0.3).train()
     torch.manual_seed(1)
     scaled, scaled_weights = attention_float32(q, k, v, dropout)
     torch.manual_seed(1)
@@ -109,6 +109,21 @@ def test_scaled_query_path_equals_mha_arithmetic_under_the_same_dropout_draws():
     assert not torch.equal(scaled, attention_ref(q, k, v))  # dropout acted
     torch.testing.assert_close(scaled_weights, exact_weights, rtol=0.0, atol=1e-15)
     torch.testing.assert_close(scaled, exact, rtol=0.0, atol=1e-14)
+
+
+def test_counter_dropout_runs_the_chunked_path_with_the_explicit_paths_mask():
+    q, k, v = (split_heads(_randn(2, length, 8, seed=seed, dtype=torch.float64), 2)
+               for seed, length in ((0, 40), (1, 7), (2, 7)))
+    dropout = CounterDropout(0.3).train()
+    torch.manual_seed(2)
+    chunked, no_weights = attention_float32(q, k, v, dropout)
+    torch.manual_seed(2)
+    exact, _ = attention_float32(q, k, v, dropout, fused=False)
+    if dropout.is_counter_based(q):
+        assert no_weights is None
+    assert not torch.equal(exact, attention_ref(q, k, v))  # dropout acted
+    torch.testing.assert_close(chunked, exact, rtol=0.0, atol=1e-14)
+
 
 def test_sine_embedding_values():
     embed = sine_embedding(torch.tensor([[0.0, 0.5]]), 4)

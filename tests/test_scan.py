@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from navsim_gmf.ops import scan as scan_module
+from navsim_gmf.ops.lazy_kernels import LazyKernels
 from navsim_gmf.ops.scan import (
     FLUSH_TINY_FLOAT32,
     ScanConfig,
@@ -653,7 +654,7 @@ def test_triton_backend_refuses_cpu_without_interpreter(monkeypatch):
 
 def test_auto_falls_back_to_torch_without_numba(monkeypatch):
     # A kernel module that cannot be imported, as on a machine without numba.
-    monkeypatch.setattr(scan_module, "_numba_kernels", scan_module._LazyKernels("navsim_gmf.ops._no_such_kernels"))
+    monkeypatch.setattr(scan_module, "_numba_kernels", LazyKernels("navsim_gmf.ops._no_such_kernels"))
     assert resolve_backend(torch.device("cpu"), "auto") == "torch"
     with pytest.raises(RuntimeError, match="numba.*failed to import.*_no_such_kernels"):
         resolve_backend(torch.device("cpu"), "numba")

@@ -39,20 +39,36 @@ def splitmix64(seed: np.uint64, index: np.uint64) -> np.uint64:
 
 @numba.njit(**_JIT)
 def masked_scale(
-    x: np.ndarray, out: np.ndarray, seed: np.uint64, shift: np.uint64, threshold: np.uint64, scale, n_jobs: int
+    x: np.ndarray,
+    out: np.ndarray,
+    seed: np.uint64,
+    shift: np.uint64,
+    threshold: np.uint64,
+    scale,
+    run: int,
+    run_stride: int,
+    offset: int,
+    parts_per_run: int,
 ) -> None:
-    """``out[i] = x[i] * (scale if splitmix64(seed, i) >> shift < threshold else 0)`` over 1-D arrays.
+    """``out[i] = x[i] * (scale if splitmix64(seed, g(i)) >> shift < threshold else 0)`` over 1-D
+    arrays, where ``g(i) = (i // run) * run_stride + offset + i % run`` is element i's index in the
+    whole tensor whose mask this is: x holds consecutive runs of ``run`` elements of it (a chunk of
+    rows of every batch-head of an attention matrix; for a whole tensor ``run = x.size``,
+    ``run_stride = offset = 0``).
 
     A multiply rather than a select, as torch's dropout: a NaN stays NaN where it is dropped.
-    ``n_jobs`` contiguous index ranges run in parallel (any value >= 1 gives the same result).
+    Each run is split into ``parts_per_run`` parallel jobs (any value >= 1 gives the same result).
     """
-    length = x.shape[0]
-    n_jobs = max(1, n_jobs)
-    per_job = (length + n_jobs - 1) // n_jobs
+    n_runs = x.shape[0] // run if run > 0 else 0
+    parts_per_run = max(1, parts_per_run)
+    per_part = (run + parts_per_run - 1) // parts_per_run
     zero = out.dtype.type(0)
-    for job in prange(n_jobs):
-        start = job * per_job
-        stop = min(length, start + per_job)
-        for i in range(start, stop):
-            keep = (splitmix64(seed, np.uint64(i)) >> shift) < threshold
-            out[i] = x[i] * (scale if keep else zero)
+    for job in prange(n_runs * parts_per_run):
+        run_index = job // parts_per_run
+        start = (job % parts_per_run) * per_part
+        stop = min(run, start + per_part)
+        base = run_index * run
+        first = run_index * run_stride + offset
+        for j in range(start, stop):
+            keep = (splitmix64(seed, np.uint64(first + j)) >> shift) < threshold
+            out[base + j] = x[base + j] * (scale if keep else zero)

@@ -28,7 +28,7 @@ import torch
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
-from navsim_gmf.ops.scan import _LazyKernels
+from navsim_gmf.ops.lazy_kernels import LazyKernels
 
 __all__ = [
     "CounterDropout",
@@ -36,8 +36,10 @@ __all__ = [
     "counter_dropout",
     "counter_dropout_ref",
     "counter_dropout_supported",
+    "draw_seed",
     "keep_mask_ref",
     "keep_threshold",
+    "masked_scale",
     "splitmix64_ref",
 ]
 
@@ -51,7 +53,7 @@ _GAMMA, _MUL_1, _MUL_2 = 0x9E3779B97F4A7C15, 0xBF58476D1CE4E5B9, 0x94D049BB13311
 _SHIFT_1, _SHIFT_2, _SHIFT_3 = 30, 27, 31
 _SUPPORTED_DTYPES = (torch.float32, torch.float64)
 
-_numba_kernels = _LazyKernels("navsim_gmf.ops._dropout_numba")
+_numba_kernels = LazyKernels("navsim_gmf.ops._dropout_numba")
 
 
 def keep_threshold(p: float) -> int:
@@ -94,17 +96,27 @@ def counter_dropout_supported(x: Tensor) -> bool:
     return x.device.type == "cpu" and x.dtype in _SUPPORTED_DTYPES and _numba_kernels() is not None
 
 
-def _masked_scale(x: Tensor, p: float, seed: int) -> Tensor:
+def masked_scale(x: Tensor, p: float, seed: int, out: Optional[Tensor] = None, run: Optional[int] = None,
+                 run_stride: int = 0, offset: int = 0, work: Optional[int] = None) -> Tensor:
+    """The numba kernel on a contiguous ``x`` (see ``_dropout_numba.masked_scale`` for ``run``,
+    ``run_stride`` and ``offset``; the defaults mask ``x`` as a whole tensor). ``out`` may be ``x``.
+
+    ``work``: elements the thread count is chosen for (default ``x.numel()``); a caller that runs
+    the kernel on successive chunks of one tensor passes the whole tensor's size, so that every
+    chunk uses the same threads (no per-call switching of numba's and torch's counts).
+    """
     kernels = _numba_kernels()
-    x = x.contiguous()
-    out = torch.empty_like(x, memory_format=torch.contiguous_format)
+    if out is None:
+        out = torch.empty_like(x, memory_format=torch.contiguous_format)
+    run = x.numel() if run is None else run
     torch_threads = torch.get_num_threads()
-    threads = kernels.threads_for(x.numel(), torch_threads)
+    threads = kernels.threads_for(x.numel() if work is None else work, torch_threads)
+    n_runs = max(1, x.numel() // max(run, 1))
     dtype = x.numpy().dtype.type
     kernels.run_with_threads(
         threads, kernels.masked_scale,
         x.reshape(-1).numpy(), out.reshape(-1).numpy(), np.uint64(seed), np.uint64(HASH_BITS - KEEP_BITS),
-        np.uint64(keep_threshold(p)), dtype(_scale(p)), threads,
+        np.uint64(keep_threshold(p)), dtype(_scale(p)), run, run_stride, offset, -(-threads // n_runs),
         restore_threads=lambda: torch.set_num_threads(torch_threads),
     )
     return out
@@ -114,12 +126,12 @@ class _CounterDropout(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x: Tensor, p: float, seed: int) -> Tensor:  # type: ignore[override]
         ctx.p, ctx.seed = p, seed
-        return _masked_scale(x, p, seed)
+        return masked_scale(x.contiguous(), p, seed)
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad: Tensor):  # type: ignore[override]
-        return _masked_scale(grad, ctx.p, ctx.seed), None, None
+        return masked_scale(grad.contiguous(), ctx.p, ctx.seed), None, None
 
 
 def draw_seed() -> int:
@@ -145,9 +157,13 @@ class CounterDropout(nn.Dropout):
     GPU run keeps torch's fused dropout. Same constructor, no parameters, no state-dict entries.
     """
 
+    def is_counter_based(self, x: Tensor) -> bool:
+        """Whether a training-mode call on ``x`` draws the counter-based mask."""
+        return self.training and 0.0 < self.p < 1.0 and not self.inplace and counter_dropout_supported(x)
+
     def forward(self, x: Tensor) -> Tensor:  # noqa: D102
         if not self.training or self.p == 0.0:
             return x
-        if self.inplace or self.p >= 1.0 or not counter_dropout_supported(x):
+        if not self.is_counter_based(x):
             return super().forward(x)
         return counter_dropout(x, self.p)

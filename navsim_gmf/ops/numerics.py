@@ -20,6 +20,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from navsim_gmf.geometry import CELL_CENTRE
+from navsim_gmf.ops.dropout import CounterDropout, draw_seed
+from navsim_gmf.ops.dropout_attention import dropout_attention
 
 # The sine embeddings' base wavelength (Transformer, DETR) and the phase of a unit coordinate.
 SINE_TEMPERATURE = 10000.0
@@ -135,18 +137,24 @@ def attention_float32(
         the model belongs to one); only active in training mode.
     :param key_padding_mask: (B, Lk), True = ignore that key.
     :param fused: the caller does not need ``nn.MultiheadAttention``'s arithmetic: PyTorch's fused
-        SDPA kernel runs when no dropout is active and there is no mask, and otherwise the explicit
-        path scales the (small) queries instead of dividing the (Lq x Lk) scores, a pass over the
-        score matrix less in the forward and in the backward. False always takes the explicit path
-        with MHA's arithmetic (what DiffusionDrive-parity needs bit for bit).
+        SDPA kernel runs when no dropout is active and there is no mask; a counter-based
+        ``CounterDropout`` without a mask runs :func:`dropout_attention` (query chunks, the same
+        mask); otherwise the explicit path scales the (small) queries instead of dividing the
+        (Lq x Lk) scores, a pass over the score matrix less in the forward and in the backward.
+        False always takes the explicit path with MHA's arithmetic (what DiffusionDrive-parity
+        needs bit for bit).
     :return: (attended (B, heads, Lq, d) in the compute dtype, weights (B, heads, Lq, Lk) or None when
-        the fused kernel ran).
+        a fused path ran).
     """
     dropout_active = dropout is not None and dropout.training and dropout.p > 0
     with torch.autocast(device_type=q.device.type, enabled=False):
         q, k, v = float32_or_wider(q), float32_or_wider(k), float32_or_wider(v)
         if fused and not dropout_active and key_padding_mask is None:
             return F.scaled_dot_product_attention(q, k, v), None
+        if (fused and key_padding_mask is None and isinstance(dropout, CounterDropout)
+                and dropout.is_counter_based(q) and q.dtype == k.dtype == v.dtype):
+            # The same seed draw and the same mask as CounterDropout on the explicit weights below.
+            return dropout_attention(q, k, v, dropout.p, draw_seed()), None
         if fused:
             scores = (q * (1.0 / math.sqrt(q.shape[-1]))) @ k.transpose(-2, -1)
         else:

@@ -34,7 +34,6 @@ shifted gates.
 from __future__ import annotations
 
 import contextlib
-import importlib
 import os
 from dataclasses import dataclass
 from typing import Iterator, Optional, Tuple
@@ -44,6 +43,7 @@ from torch import Tensor
 from torch.autograd.function import once_differentiable
 
 from navsim_gmf.common.validation import reject_non_finite
+from navsim_gmf.ops.lazy_kernels import LazyKernels
 from navsim_gmf.ops.numerics import compute_dtype
 
 __all__ = [
@@ -312,26 +312,7 @@ def _torch_scan_backward(a: Tensor, h: Tensor, grad_h: Tensor, chunk: int, tiny:
 # Numba backend
 # ---------------------------------------------------------------------------------------------
 
-class _LazyKernels:
-    """A kernel module imported on first use (numba and triton compile or import slowly, and are
-    optional); remembers why the import failed, for the error of a backend forced by name."""
-
-    def __init__(self, module_name: str) -> None:
-        self.module_name = module_name
-        self.module = None
-        self.error: Optional[BaseException] = None
-
-    def __call__(self):
-        """The module, or None when it cannot be imported."""
-        if self.module is None and self.error is None:
-            try:
-                self.module = importlib.import_module(self.module_name)
-            except Exception as error:  # noqa: BLE001 - any import failure means "not available"
-                self.error = error
-        return self.module
-
-
-_numba_kernels = _LazyKernels("navsim_gmf.ops._scan_numba")
+_numba_kernels = LazyKernels("navsim_gmf.ops._scan_numba")
 
 
 def numba_available() -> bool:
@@ -388,7 +369,7 @@ def _numba_scan_backward(a: Tensor, h: Tensor, grad_h: Tensor, tiny: float) -> T
 
 # Triton's CPU interpreter: when set to "1", the triton backend also accepts CPU tensors (tests).
 TRITON_INTERPRET_ENV = "TRITON_INTERPRET"
-_triton_kernels = _LazyKernels("navsim_gmf.ops._scan_triton")
+_triton_kernels = LazyKernels("navsim_gmf.ops._scan_triton")
 
 
 # ---------------------------------------------------------------------------------------------
