@@ -48,6 +48,46 @@ def test_fast_path_matches_reference_in_float64(config):
         torch.testing.assert_close(g_fast, g_ref, rtol=1e-10, atol=1e-10)
 
 
+
+@pytest.mark.parametrize(
+    "config",
+    [AwareSSMConfig(), AwareSSMConfig(expansion=2, direction_aware=False, distance_decay=False, output_norm=False)],
+)
+def test_cell_path_equals_the_reference_on_the_gathered_sequences(config):
+    # forward_cells projects each cell once and gathers Delta and the drive into every order.
+    torch.manual_seed(3)
+    module = AwareSSM(config, 6).double()
+    generator = torch.Generator().manual_seed(4)
+    batch, num_cells = 2, 15
+    cells = torch.randn(batch, num_cells, 6, generator=generator, dtype=torch.float64, requires_grad=True)
+    distance = torch.rand(num_cells, generator=generator, dtype=torch.float64)
+    # Two permutations, and a partial order that visits some cells twice.
+    orders = torch.stack([torch.randperm(num_cells, generator=generator), torch.randperm(num_cells, generator=generator),
+                          torch.randint(0, num_cells, (num_cells,), generator=generator)])
+    patterns = (PATTERN_RASTER, PATTERN_ZIGZAG, PATTERN_RASTER)
+    decay = distance if config.distance_decay else None
+    fast = module.forward_cells(cells, orders, decay, patterns)
+    sequences = cells[:, orders].transpose(0, 1)  # (P, B, L, C)
+    ref = aware_ssm_ref(module, sequences, distance[orders] if config.distance_decay else None, patterns)
+    torch.testing.assert_close(fast, ref, rtol=1e-12, atol=1e-12)
+    grads_fast = torch.autograd.grad(fast.square().sum(), [cells, *module.parameters()])
+    grads_ref = torch.autograd.grad(ref.square().sum(), [cells, *module.parameters()])
+    for g_fast, g_ref in zip(grads_fast, grads_ref):
+        torch.testing.assert_close(g_fast, g_ref, rtol=1e-10, atol=1e-10)
+
+
+def test_cell_path_rejects_bad_shapes():
+    module = AwareSSM(AwareSSMConfig(), 6)
+    cells, distance, orders = torch.randn(1, 8, 6), torch.rand(8), torch.arange(8)[None]
+    with pytest.raises(ValueError, match="cells of shape"):
+        module.forward_cells(cells[..., :5], orders, distance, (0,))
+    with pytest.raises(ValueError, match="orders must be"):
+        module.forward_cells(cells, orders, distance, (0, 1))
+    with pytest.raises(ValueError, match="distance"):
+        module.forward_cells(cells, orders, distance[:5], (0,))
+    with pytest.raises(ValueError, match="pattern indices"):
+        module.forward_cells(cells, orders, distance, (7,))
+
 def test_single_pattern_forward_equals_its_slot_of_the_stack():
     torch.manual_seed(2)
     module = AwareSSM(AwareSSMConfig(), 6).double()

@@ -159,13 +159,17 @@ class AwareSSM(nn.Module):
         ).to(dtype)  # (3, d)
         return weights @ directions
 
+    @staticmethod
+    def _check_patterns(pattern_indices: Sequence[int]) -> None:
+        if any(not 0 <= p < NUM_PATTERNS for p in pattern_indices):
+            raise ValueError(f"pattern indices must be in [0, {NUM_PATTERNS}), got {list(pattern_indices)}")
+
     def _check(self, x_stack: torch.Tensor, distance: Optional[torch.Tensor], pattern_indices: Sequence[int]) -> None:
         if x_stack.dim() != 4 or x_stack.shape[-1] != self.channels:
             raise ValueError(f"expected x of shape (P, B, L, {self.channels}), got {tuple(x_stack.shape)}")
         if len(pattern_indices) != x_stack.shape[0]:
             raise ValueError(f"{len(pattern_indices)} pattern indices for {x_stack.shape[0]} stacked sequences")
-        if any(not 0 <= p < NUM_PATTERNS for p in pattern_indices):
-            raise ValueError(f"pattern indices must be in [0, {NUM_PATTERNS}), got {list(pattern_indices)}")
+        self._check_patterns(pattern_indices)
         if self.config.distance_decay:
             if distance is None:
                 raise ValueError("distance_decay is on: pass distance (P, L), d_i / d_max aligned with each sequence")
@@ -186,21 +190,67 @@ class AwareSSM(nn.Module):
         ``pattern_indices[p]`` (PATTERN_RASTER / PATTERN_ZIGZAG) picks the direction weights of slot p.
         """
         self._check(x_stack, distance, pattern_indices)
-        num_patterns, batch, length, _ = x_stack.shape
         compute = compute_dtype(x_stack)
         if self.config.distance_decay:
             decay = self.decay_factor(distance.to(device=x_stack.device, dtype=compute))
             x_stack = (x_stack.to(compute) * decay[:, None, :, None]).to(x_stack.dtype)
-        projected = self.in_proj(x_stack)
-        delta, drive_b, drive_c = projected.to(compute).chunk(NUM_INPUT_PROJECTIONS, dim=-1)
+        delta, drive = self._delta_and_drive(x_stack, compute)
+        return self._scan_and_project(delta, drive, pattern_indices, x_stack.dtype)
+
+    def forward_cells(
+        self,
+        cells: torch.Tensor,
+        orders: torch.Tensor,
+        distance: Optional[torch.Tensor],
+        pattern_indices: Sequence[int],
+    ) -> torch.Tensor:
+        """All patterns from the cells in any order: ``cells (B, N, C)``, ``orders (P, L)`` (indices
+        into N), ``distance (N,)`` per cell -> ``(P, B, L, C)``.
+
+        Equals ``forward_patterns(cells[:, orders].transpose(0, 1), distance[orders], ...)``. The
+        decay, the input projection and the drive B * C are functions of the cell alone, so they run
+        once per cell instead of once per pattern (half the input-projection work for raster +
+        zigzag); only Delta and the drive are gathered into each order.
+        """
+        if cells.dim() != 3 or cells.shape[-1] != self.channels:
+            raise ValueError(f"expected cells of shape (B, N, {self.channels}), got {tuple(cells.shape)}")
+        if orders.dim() != 2 or len(pattern_indices) != orders.shape[0]:
+            raise ValueError(f"orders must be (P, L) with P = {len(pattern_indices)} patterns, got {tuple(orders.shape)}")
+        self._check_patterns(pattern_indices)
+        batch, num_cells, _ = cells.shape
+        if self.config.distance_decay and (distance is None or distance.shape != (num_cells,)):
+            raise ValueError(f"distance_decay is on: pass distance (N,) = ({num_cells},) per cell")
+        compute = compute_dtype(cells)
+        if self.config.distance_decay:
+            decay = self.decay_factor(distance.to(device=cells.device, dtype=compute))
+            cells = (cells.to(compute) * decay[None, :, None]).to(cells.dtype)
+        delta, drive = self._delta_and_drive(cells, compute)  # (B, N, d) each
+        # Rows of the (B * N, d) tables in (P, B, L) order: one gather per field, contiguous output.
+        offsets = torch.arange(batch, device=cells.device).view(1, batch, 1) * num_cells
+        rows = (orders.to(cells.device)[:, None, :] + offsets).reshape(-1)
+        shape = (orders.shape[0], batch, orders.shape[1], self.d_state)
+        delta = delta.reshape(batch * num_cells, self.d_state).index_select(0, rows).view(shape)
+        drive = drive.reshape(batch * num_cells, self.d_state).index_select(0, rows).view(shape)
+        return self._scan_and_project(delta, drive, pattern_indices, cells.dtype)
+
+    def _delta_and_drive(self, x: torch.Tensor, compute: torch.dtype) -> Tuple[torch.Tensor, torch.Tensor]:
+        """``x (..., C)`` (decayed) -> (Delta, B * C), each ``(..., d_state)`` in ``compute``."""
+        delta, drive_b, drive_c = self.in_proj(x).to(compute).chunk(NUM_INPUT_PROJECTIONS, dim=-1)
+        return delta, drive_b * drive_c
+
+    def _scan_and_project(
+        self, delta: torch.Tensor, drive: torch.Tensor, pattern_indices: Sequence[int], out_dtype: torch.dtype
+    ) -> torch.Tensor:
+        """``delta``, ``drive`` ``(P, B, L, d)`` in the compute dtype -> ``(P, B, L, C)`` in ``out_dtype``."""
+        num_patterns, batch, length, _ = delta.shape
+        compute = delta.dtype
         bias = self.transition_bias(pattern_indices, compute)  # (P, d)
         gate = torch.sigmoid(bias[:, None, None, :] + delta)
-        drive = drive_b * drive_c
         shape = (num_patterns * batch, length, self.d_state)
         state = diagonal_scan(gate.reshape(shape), drive.reshape(shape)).to(compute)
         if self.out_norm is not None:
             state = self.out_norm(state)
-        out = self.out_proj(state.to(x_stack.dtype))
+        out = self.out_proj(state.to(out_dtype))
         return out.reshape(num_patterns, batch, length, self.channels)
 
     def forward(

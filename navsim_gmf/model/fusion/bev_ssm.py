@@ -29,7 +29,6 @@ from navsim_gmf.model.fusion.positional import BEVPolarPositionalEncoding, Polar
 from navsim_gmf.model.fusion.scan_orders import (
     LINE_AXES,
     LINE_AXIS_X,
-    grid_to_sequences,
     inverse_order,
     raster_order,
     sequences_to_grid,
@@ -202,29 +201,29 @@ class BEVSSMBlock(nn.Module):
         self.fusion = AdaptiveFeatureFusion(channels, len(config.paths), hidden)
         self.out_norm = ChannelLayerNorm(channels)
         self.last_fusion_weights: Optional[torch.Tensor] = None
-        # (H, W, device) -> (orders (S, L), inverses (S, L), distances (S, L)); pure functions of the
-        # config, so kept out of the state dict.
+        # (H, W, device) -> (orders (S, L), inverses (S, L), cell distances (L,)); pure functions of
+        # the config, so kept out of the state dict.
         self._scan_cache: Dict[Tuple[int, int, torch.device], Tuple[torch.Tensor, ...]] = {}
 
     def scan_geometry(self, height: int, width: int, device: torch.device) -> Tuple[torch.Tensor, ...]:
-        """Orders, inverse orders and normalised distances along each scan path, each ``(S, H*W)``."""
+        """Orders and inverse orders of the scan paths, each ``(S, H*W)``, and the normalised
+        distance of every cell in row-major order, ``(H*W,)``."""
         key = (height, width, device)
         if key not in self._scan_cache:
             make = {PATH_RASTER: raster_order, PATH_ZIGZAG: zigzag_order}
             orders = torch.stack([make[p](height, width, self.config.scan_line_axis) for p in self.scan_paths])
             inverses = torch.stack([inverse_order(order) for order in orders])
             distance = normalised_distance(height, width, self.config.pe.x_range, self.config.pe.y_range).reshape(-1)
-            distances = distance[orders]
-            self._scan_cache[key] = (orders.to(device), inverses.to(device), distances.to(device))
+            self._scan_cache[key] = (orders.to(device), inverses.to(device), distance.to(device))
         return self._scan_cache[key]
 
     def scan_paths_forward(self, y: torch.Tensor) -> Dict[str, torch.Tensor]:
         """Raster and zigzag paths through one AwareSSM call: ``y (B, C, H, W)`` -> name -> map."""
         _, _, height, width = y.shape
-        orders, inverses, distances = self.scan_geometry(height, width, y.device)
-        sequences = grid_to_sequences(y, orders)  # (S, B, L, C)
+        orders, inverses, distance = self.scan_geometry(height, width, y.device)
+        cells = y.flatten(2).transpose(1, 2)  # (B, H*W, C): a view when y is channels-last
         patterns = [SCAN_PATTERN_OF_PATH[p] for p in self.scan_paths]
-        scanned = self.ssm.forward_patterns(sequences, distances if self.config.ssm.distance_decay else None, patterns)
+        scanned = self.ssm.forward_cells(cells, orders, distance if self.config.ssm.distance_decay else None, patterns)
         grids = sequences_to_grid(scanned, orders, height, width, inverses)  # (S, B, C, H, W)
         return {name: grids[index] for index, name in enumerate(self.scan_paths)}
 
