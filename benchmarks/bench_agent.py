@@ -14,6 +14,8 @@ default (ResNet-34, 256 x 1024 camera, 256 x 256 14-D pillars), no weight downlo
     PYTHONPATH=. python benchmarks/bench_agent.py [--repeats 7] [--threads 1] [--only forward]
     PYTHONPATH=$NAVSIM_DEVKIT_ROOT:. python benchmarks/bench_agent.py      # against TransfuserAgent
     PYTHONPATH=. python benchmarks/bench_agent.py --profile                # where our forward's time goes
+    PYTHONPATH=$NAVSIM_DEVKIT_ROOT:. python benchmarks/bench_agent.py --kernel-split --repeats 4
+                                           # compute kernels vs the rest, both agents (profiler self time)
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import argparse
 import os
 import statistics
 import time
-from typing import Any, Callable, Dict, List, Mapping, Tuple
+from typing import Any, Callable, Dict, List, Mapping, Sequence, Tuple
 
 import torch
 
@@ -36,6 +38,7 @@ DEFAULT_REPEATS = 7
 DEFAULT_WARMUP = 1
 SEED = 0
 MS_PER_S = 1000.0
+US_PER_MS = 1000.0
 PROFILE_ROWS = 25
 
 
@@ -133,6 +136,44 @@ def profile_forward(agent: GMFDriveAgent) -> None:
     print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=PROFILE_ROWS))
 
 
+# Op names (substrings) of the compute kernels: what stays even if every elementwise, copy and
+# normalisation op were free. Everything else counts as "other".
+KERNEL_OPS = ("convolution", "addmm", "aten::mm", "bmm", "scaled_dot_product", "grid_sampler", "DropoutAttention")
+
+
+def kernel_split(agents: Dict[str, Any], label: str, step_names: Sequence[str], repeats: int) -> None:
+    """Per step kind, torch.profiler self time of both agents (alternating), split into kernels and
+    the rest; prints our kernel time against the baseline's whole step."""
+    from torch.profiler import ProfilerActivity, profile
+
+    wide = len(label) + len(" kernels") + 2
+    ratio_name = f"ours kernels / {label} total"
+    print(f"{'step':<9}{'run':>4}{'ours kernels':>14}{'ours other':>12}{label + ' kernels':>{wide}}{label + ' other':>{wide}}"
+          f"{ratio_name:>{len(ratio_name) + 2}}")
+    for step_name in step_names:
+        step, size = STEPS[step_name]
+        data = {name: batch(agent, size) for name, agent in agents.items()}
+        for name, agent in agents.items():
+            step(agent, *data[name])
+        for run in range(repeats):
+            split = {}
+            for name, agent in agents.items():
+                with profile(activities=[ProfilerActivity.CPU]) as prof:
+                    step(agent, *data[name])
+                kernels = other = 0.0
+                for event in prof.key_averages():
+                    ms = event.self_cpu_time_total / US_PER_MS
+                    if any(op in event.key for op in KERNEL_OPS):
+                        kernels += ms
+                    else:
+                        other += ms
+                split[name] = (kernels, other)
+            ours_kernels, ours_other = split["gmf_drive"]
+            base_kernels, base_other = split[label]
+            print(f"{step_name:<9}{run:>4}{ours_kernels:>14.0f}{ours_other:>12.0f}{base_kernels:>{wide}.0f}"
+                  f"{base_other:>{wide}.0f}{ours_kernels / (base_kernels + base_other):>{len(ratio_name) + 2}.2f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=DEFAULT_REPEATS, help="timed steps per agent (median)")
@@ -140,6 +181,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch's default)")
     parser.add_argument("--only", choices=sorted(STEPS), help="time one step kind only")
     parser.add_argument("--profile", action="store_true", help="print where our batch-1 forward spends its time")
+    parser.add_argument("--kernel-split", action="store_true",
+                        help="profile both agents: compute kernels vs the rest (self time, one row per repeat)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -149,6 +192,9 @@ def main() -> None:
         profile_forward(agents["gmf_drive"])
         return
     label, agents[label] = baseline()
+    if args.kernel_split:
+        kernel_split(agents, label, [args.only] if args.only else list(STEPS), args.repeats)
+        return
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, load average {load[0]:.2f}; "
           f"median (min) of {args.repeats}; baseline {label}")
