@@ -106,22 +106,18 @@ def _ms_deform_attn_grid_sample(
     _, queries, _, _, points, _ = sampling_locations.shape
     grids = sampling_locations * GRID_SCALE - GRID_SHIFT
     output = value.new_zeros(batch * heads, head_dim, queries)
-    start = 0
+    # split / unbind rather than a slice per level: their backward assembles one gradient tensor,
+    # where each slice's backward allocates a zero tensor of the whole input and adds it up.
+    level_values = value.split([height * width for height, width in shapes], dim=1)
+    level_grids, level_weights_all = grids.unbind(dim=3), attention_weights.unbind(dim=3)
     # One level at a time: peak memory is one level's (B*heads, D, Q, P) samples, not all levels'.
     for level, (height, width) in enumerate(shapes):
-        level_value = (
-            value[:, start : start + height * width]
-            .permute(0, 2, 3, 1)
-            .reshape(batch * heads, head_dim, height, width)
-        )
-        start += height * width
-        level_grid = grids[:, :, :, level].permute(0, 2, 1, 3, 4).reshape(batch * heads, queries, points, 2)
+        level_value = level_values[level].permute(0, 2, 3, 1).reshape(batch * heads, head_dim, height, width)
+        level_grid = level_grids[level].permute(0, 2, 1, 3, 4).reshape(batch * heads, queries, points, 2)
         samples = F.grid_sample(
             level_value, level_grid, mode="bilinear", padding_mode="zeros", align_corners=False
         )  # (B*heads, D, Q, P)
-        level_weights = attention_weights[:, :, :, level].permute(0, 2, 1, 3).reshape(
-            batch * heads, 1, queries, points
-        )
+        level_weights = level_weights_all[level].permute(0, 2, 1, 3).reshape(batch * heads, 1, queries, points)
         output = output + (samples * level_weights).sum(dim=-1)
     return output.view(batch, heads, head_dim, queries).permute(0, 3, 1, 2).reshape(
         batch, queries, heads * head_dim
