@@ -148,8 +148,8 @@ def kernel_split(agents: Dict[str, Any], label: str, step_names: Sequence[str], 
 
     wide = len(label) + len(" kernels") + 2
     ratio_name = f"ours kernels / {label} total"
-    print(f"{'step':<9}{'run':>4}{'ours kernels':>14}{'ours other':>12}{label + ' kernels':>{wide}}{label + ' other':>{wide}}"
-          f"{ratio_name:>{len(ratio_name) + 2}}")
+    print(f"{'step':<9}{'run':>4}{'ours kernels':>14}{'ours other':>12}"
+          f"{label + ' kernels':>{wide}}{label + ' other':>{wide}}{ratio_name:>{len(ratio_name) + 2}}")
     for step_name in step_names:
         step, size = STEPS[step_name]
         data = {name: batch(agent, size) for name, agent in agents.items()}

@@ -62,8 +62,11 @@ def test_cell_path_equals_the_reference_on_the_gathered_sequences(config):
     cells = torch.randn(batch, num_cells, 6, generator=generator, dtype=torch.float64, requires_grad=True)
     distance = torch.rand(num_cells, generator=generator, dtype=torch.float64)
     # Two permutations, and a partial order that visits some cells twice.
-    orders = torch.stack([torch.randperm(num_cells, generator=generator), torch.randperm(num_cells, generator=generator),
-                          torch.randint(0, num_cells, (num_cells,), generator=generator)])
+    orders = torch.stack([
+        torch.randperm(num_cells, generator=generator),
+        torch.randperm(num_cells, generator=generator),
+        torch.randint(0, num_cells, (num_cells,), generator=generator),
+    ])
     patterns = (PATTERN_RASTER, PATTERN_ZIGZAG, PATTERN_RASTER)
     decay = distance if config.distance_decay else None
     fast = module.forward_cells(cells, orders, decay, patterns)
@@ -85,6 +88,8 @@ def test_cell_path_rejects_bad_shapes():
         module.forward_cells(cells, orders, distance, (0, 1))
     with pytest.raises(ValueError, match="distance"):
         module.forward_cells(cells, orders, distance[:5], (0,))
+    with pytest.raises(ValueError, match="outside the 8 cells"):
+        module.forward_cells(cells, orders + 1, distance, (0,))
     with pytest.raises(ValueError, match="pattern indices"):
         module.forward_cells(cells, orders, distance, (7,))
 

@@ -60,7 +60,9 @@ def _chunks(length: int, chunk: int):
 
 class _DropoutAttention(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, q: Tensor, k: Tensor, v: Tensor, p: float, seed: int, chunk: int) -> Tensor:  # type: ignore[override]
+    def forward(  # type: ignore[override]
+        ctx, q: Tensor, k: Tensor, v: Tensor, p: float, seed: int, chunk: int
+    ) -> Tensor:
         batch, heads, length_q, head_dim = q.shape
         length_k = k.shape[2]
         scale = 1.0 / math.sqrt(head_dim)

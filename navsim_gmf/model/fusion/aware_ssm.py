@@ -215,9 +215,15 @@ class AwareSSM(nn.Module):
         if cells.dim() != 3 or cells.shape[-1] != self.channels:
             raise ValueError(f"expected cells of shape (B, N, {self.channels}), got {tuple(cells.shape)}")
         if orders.dim() != 2 or len(pattern_indices) != orders.shape[0]:
-            raise ValueError(f"orders must be (P, L) with P = {len(pattern_indices)} patterns, got {tuple(orders.shape)}")
+            raise ValueError(
+                f"orders must be (P, L) with P = {len(pattern_indices)} patterns, got {tuple(orders.shape)}"
+            )
         self._check_patterns(pattern_indices)
         batch, num_cells, _ = cells.shape
+        # Checked only for host-side orders: reading a device tensor's max would synchronise every call.
+        host_orders = orders.device.type == "cpu" and orders.numel()
+        if host_orders and not 0 <= int(orders.min()) <= int(orders.max()) < num_cells:
+            raise ValueError(f"orders index outside the {num_cells} cells")
         if self.config.distance_decay and (distance is None or distance.shape != (num_cells,)):
             raise ValueError(f"distance_decay is on: pass distance (N,) = ({num_cells},) per cell")
         compute = compute_dtype(cells)
