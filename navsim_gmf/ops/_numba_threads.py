@@ -12,16 +12,16 @@ import numba
 MIN_ELEMENTS_PER_THREAD = 1 << 20
 
 
-def threads_for(numel: int, torch_threads: int, min_per_thread: int = MIN_ELEMENTS_PER_THREAD) -> int:
+def threads_for(numel: int, torch_threads: int) -> int:
     """Threads one kernel call may use: at most torch's intra-op count and numba's pool, and one
-    per ``min_per_thread`` elements.
+    per MIN_ELEMENTS_PER_THREAD elements.
 
     Why follow torch: numba's pool ignores ``torch.set_num_threads``, which is how DataLoader
     workers, NAVSIM's ray workers and users limit a process's threads. A pool thread on a core
     another process keeps busy only runs when the scheduler gives it a slice, and the call waits for
     it: the batch-1 scan (2 x 4096 x 64) took 8 ms instead of 0.13 ms with the second core busy.
     """
-    return max(1, min(numba.config.NUMBA_NUM_THREADS, torch_threads, numel // min_per_thread))
+    return max(1, min(numba.config.NUMBA_NUM_THREADS, torch_threads, numel // MIN_ELEMENTS_PER_THREAD))
 
 
 def run_with_threads(n_threads: int, kernel, *args, restore_threads: Callable[[], None]) -> None:
